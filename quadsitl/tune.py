@@ -18,6 +18,13 @@ three axes of the per-axis RMSE vectors, metrics from ``t >= mission_start_s`` a
 * dcm, madgwick: ``|att| + 20 |b_g|`` (both estimate a gyro bias)
 * kalman: ``|p|`` (m), position filter on the DCM attitude (the thesis's set-up)
 
+``cost="thesis"`` (attitude filters) scores a flight instead by its worst axis against the
+thesis: ``max over roll/pitch/yaw of RMSE / (thesis table 3.2 or 3.3 figure for the flight's
+scenario and this filter)``, so a mean below 1 means the flights meet the report's target on
+average; its space adds the filter's measurement noise (Suh ``accel_noise_var``, Ferrarese
+``meas_var``), because with a multirotor's accelerometer (thrust, not gravity) that is the
+quantity that sets the tilt error (docs/tune.md, "Against the thesis's tables").
+
 Determinism: every trial's parameters are drawn up front from ``SeedSequence(seed, spawn_key=
 (stage, index))`` (unit-cube samples mapped into log-space boxes that depend only on earlier
 stages' results), the flights from ``SeedSequence(seed)``; workers only evaluate, results are
@@ -43,6 +50,7 @@ CACHE_VERSION = 1
 SCENARIOS = ("thesis", "thesis-bias10")
 FILTER_NAMES = ("suh", "ferrarese", "dcm", "madgwick", "kalman")
 METHODS = ("staged", "de", "both")
+COSTS = ("filter", "thesis")
 STAGE_SHARE = (0.4, 0.35, 0.25)  # fraction of the budget per stage of the staged search
 
 
@@ -94,6 +102,32 @@ SPACES = {
     "kalman": Space((Dim("accel_noise_psd", -4.0, 3.0, "q", "m^2/s^3"),), ((0,), 1.0), ((0,), 0.3)),
 }
 
+# cost="thesis": the same boxes plus the measurement noise the tilt error depends on
+SPACES_THESIS = {
+    "suh": Space(SPACES["suh"].dims + (Dim("accel_noise_var", -3.0, 2.5, "R_a", "(m/s^2)^2"),),
+                 ((0, 1), 2.0), ((2, 3), 1.0)),
+    "ferrarese": Space(SPACES["ferrarese"].dims + (Dim("meas_var", -3.0, 1.5, "R", "1"),),
+                       ((0, 2), 2.0), ((0, 1, 2), 0.5)),
+    "dcm": SPACES["dcm"],
+    "madgwick": SPACES["madgwick"],
+}
+THESIS_COST_TEXT = "max over axes of RMSE / thesis table 3.2-3.3 figure"
+
+
+def space_for(name: str, cost: str = "filter") -> Space:
+    if cost not in COSTS:
+        raise TuneError(f"cost: expected one of {COSTS}, got {cost!r}")
+    if cost == "thesis":
+        if name not in SPACES_THESIS:
+            raise TuneError(f"cost 'thesis' scores attitude filters against tables 3.2-3.3; {name!r} has none")
+        return SPACES_THESIS[name]
+    return SPACES[name]
+
+
+def cost_text(name: str, cost: str = "filter") -> str:
+    return THESIS_COST_TEXT if cost == "thesis" else COST_TEXT[name]
+
+
 COST_TEXT = {
     "suh": "5|att_deg| + |b_a| + 20|b_g|  (eq. 3.21)",
     "ferrarese": "5|att_deg| + 20|b_g|",
@@ -121,11 +155,11 @@ def make_params(name: str, values: dict):
         raise TuneError(f"params for {name}: {exc}") from None
 
 
-def default_values(name: str) -> dict:
+def default_values(name: str, cost: str = "filter") -> dict:
     """The tuned fields' default values (Suh's q1 default is None = 0.25 R_g T_s: its value)."""
     p = params_class(name)()
     out = {}
-    for d in SPACES[name].dims:
+    for d in space_for(name, cost).dims:
         v = getattr(p, d.field)
         if v is None:  # derived defaults: Suh's q1 = 0.25 R_g T_s, Madgwick's beta from eq. 3.12
             v = {"att_process_var": "q_att", "beta": "beta_eff"}[d.field]
@@ -411,8 +445,17 @@ def attitude_metrics(name: str, fl: dict, q, bg, ba) -> dict:
     return out
 
 
-def cost_of(name: str, metrics: dict) -> float:
-    """The filter's tuning cost from one flight's metrics (module docstring)."""
+def cost_of(name: str, metrics: dict, cost: str = "filter", scenario: str | None = None) -> float:
+    """The filter's tuning cost from one flight's metrics (module docstring); ``cost="thesis"``
+    needs the flight's ``scenario``."""
+    if cost == "thesis":
+        from quadsitl.thesis_tables import THESIS_ATTITUDE_RMSE_DEG
+
+        try:
+            ref = THESIS_ATTITUDE_RMSE_DEG[scenario][name]
+        except KeyError:
+            raise TuneError(f"cost 'thesis': no thesis figure for {name!r} on scenario {scenario!r}") from None
+        return float(max(a / ref[k] for a, k in zip(metrics["att_rmse_deg"], ("roll", "pitch", "yaw"))))
     if name == "kalman":
         return float(np.linalg.norm(metrics["pos_rmse_m"]))
     att = np.linalg.norm(metrics["att_rmse_deg"])
@@ -426,7 +469,7 @@ def cost_of(name: str, metrics: dict) -> float:
     return float(att + 20.0 * bg)
 
 
-def evaluate_task(filter_name: str, params: dict, flight: dict) -> dict:
+def evaluate_task(filter_name: str, params: dict, flight: dict, cost: str = "filter") -> dict:
     """One (trial, flight) evaluation: ``{'cost': float, 'metrics': dict}``. Top-level and
     picklable: the function every executor (process pool, dask) runs unchanged."""
     fl = load_flight(flight)
@@ -438,7 +481,7 @@ def evaluate_task(filter_name: str, params: dict, flight: dict) -> dict:
     else:
         q, bg, ba = run_attitude(filter_name, p, fl)
         metrics = attitude_metrics(filter_name, fl, q, bg, ba)
-    c = cost_of(filter_name, metrics)
+    c = cost_of(filter_name, metrics, cost, flight["scenario"])
     if not math.isfinite(c):
         c = 1e9  # a diverged filter: worst, but still comparable and JSON-safe
     return {"cost": c, "metrics": metrics}
@@ -515,10 +558,12 @@ class TuneConfig:
     method: str = "both"
     out_dir: str = "tune"
     cache_dir: str | None = None  # flights cache; None = <out_dir>/cache
+    cost: str = "filter"  # "filter" (the costs above) or "thesis" (worst axis / thesis figure)
 
     def __post_init__(self):
         if self.filter not in FILTER_NAMES:
             raise TuneError(f"filter: expected one of {FILTER_NAMES}, got {self.filter!r}")
+        space_for(self.filter, self.cost)  # raises on an unknown cost or kalman with "thesis"
         if self.method not in METHODS:
             raise TuneError(f"method: expected one of {METHODS}, got {self.method!r}")
         if not (isinstance(self.trials, int) and self.trials >= 3):
@@ -528,8 +573,15 @@ class TuneConfig:
 
     def identity(self) -> dict:
         """What must match for --resume to continue a results file."""
-        return {"format": TUNE_FORMAT, "filter": self.filter, "trials": self.trials, "seed": self.seed,
-                "flights": self.flights, "duration_s": self.duration_s, "method": self.method}
+        out = {"format": TUNE_FORMAT, "filter": self.filter, "trials": self.trials, "seed": self.seed,
+               "flights": self.flights, "duration_s": self.duration_s, "method": self.method}
+        if self.cost != "filter":  # results files written before the option stay resumable
+            out["cost"] = self.cost
+        return out
+
+    @property
+    def space(self) -> Space:
+        return space_for(self.filter, self.cost)
 
     @property
     def results_path(self) -> Path:
@@ -574,7 +626,8 @@ class Runner:
         if counted and self.stop_after is not None and self.new + len(todo) > self.stop_after:
             todo = todo[: max(0, self.stop_after - self.new)]
             stop = True
-        futs = [[self.ex.submit(evaluate_task, self.cfg.filter, p, fl) for fl in self.flights] for _, p in todo]
+        futs = [[self.ex.submit(evaluate_task, self.cfg.filter, p, fl, self.cfg.cost) for fl in self.flights]
+                for _, p in todo]
         try:
             for (k, p), fs in zip(todo, futs):
                 res = [f.result() for f in fs]
@@ -599,7 +652,7 @@ class Runner:
         path.parent.mkdir(parents=True, exist_ok=True)
         trials = sorted(self.trials.values(), key=lambda t: t["key"])
         data = {"config": self.cfg.identity(), "flights": [_public(f) for f in self.flights],
-                "cost": COST_TEXT[self.cfg.filter], "trials": trials,
+                "cost": cost_text(self.cfg.filter, self.cfg.cost), "trials": trials,
                 "elapsed_s_this_session": round(time.monotonic() - self.t0, 3)}
         tmp = path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(data, indent=1), encoding="utf-8")
@@ -622,12 +675,12 @@ def _unit(seed: int, key: tuple, ndim: int) -> np.ndarray:
     return np.random.default_rng(ss).random(ndim)
 
 
-def _values(name: str, x_log10) -> dict:
-    return {d.field: float(10.0 ** x) for d, x in zip(SPACES[name].dims, x_log10)}
+def _values(sp: Space, x_log10) -> dict:
+    return {d.field: float(10.0 ** x) for d, x in zip(sp.dims, x_log10)}
 
 
-def _log10_of(name: str, values: dict) -> np.ndarray:
-    return np.array([math.log10(values[d.field]) for d in SPACES[name].dims])
+def _log10_of(sp: Space, values: dict) -> np.ndarray:
+    return np.array([math.log10(values[d.field]) for d in sp.dims])
 
 
 def stage_budgets(n: int) -> tuple:
@@ -643,8 +696,7 @@ def staged_search(run: Runner) -> dict:
     """The thesis's three-stage random search (section 3.1.4): (1) every parameter log-uniform
     over its whole box; (2) the ``stage2`` parameters log-uniform within +-w decades of the best
     so far, the others held at it; (3) the same for ``stage3``."""
-    name = run.cfg.filter
-    sp = SPACES[name]
+    sp = run.cfg.space
     lo = np.array([d.lo for d in sp.dims])
     hi = np.array([d.hi for d in sp.dims])
     ndim = len(sp.dims)
@@ -665,12 +717,12 @@ def staged_search(run: Runner) -> dict:
         for i in range(nb):
             u = _unit(run.cfg.seed, (1, stage, i), ndim)
             x = box_lo + u * (box_hi - box_lo)
-            items.append((f"staged/{stage}/{idx:05d}", _values(name, x)))
+            items.append((f"staged/{stage}/{idx:05d}", _values(sp, x)))
             idx += 1
         for t in run.evaluate(items, "staged", stage):
             if t["cost"] < best_cost:
-                best_cost, best_x = t["cost"], _log10_of(name, t["params"])
-    return {"best_params": _values(name, best_x), "best_cost": best_cost, "evaluations": sum(budgets)}
+                best_cost, best_x = t["cost"], _log10_of(sp, t["params"])
+    return {"best_params": _values(sp, best_x), "best_cost": best_cost, "evaluations": sum(budgets)}
 
 
 def de_search(run: Runner) -> dict:
@@ -679,8 +731,7 @@ def de_search(run: Runner) -> dict:
     each generation is one batch through the executor (``workers=`` a map)."""
     from scipy.optimize import differential_evolution
 
-    name = run.cfg.filter
-    sp = SPACES[name]
+    sp = run.cfg.space
     ndim = len(sp.dims)
     n = run.cfg.trials
     pop = max(5, min(5 * ndim, n // 4))
@@ -693,7 +744,7 @@ def de_search(run: Runner) -> dict:
         xs = [np.asarray(x, float) for x in xs]
         items = []
         for x in xs:
-            items.append((f"de/{counter[0]:05d}", _values(name, x)))
+            items.append((f"de/{counter[0]:05d}", _values(sp, x)))
             counter[0] += 1
         return [t["cost"] for t in run.evaluate(items, "de", None)]
 
@@ -729,18 +780,18 @@ def run_tune(cfg: TuneConfig, executor, resume: bool = False, stop_after=None, p
         f.result()
     run = Runner(cfg, executor, flights, resume, stop_after, progress)
     name = cfg.filter
-    refs = {"default": default_values(name)}
+    refs = {"default": default_values(name, cfg.cost)}
     if name == "suh":
         from estimators.suh import SuhParams
 
         for label, p in (("suh_original", SuhParams.original()), ("thesis_monte_carlo", SuhParams.thesis_monte_carlo())):
             refs[label] = {d.field: float(p.q_att if d.field == "att_process_var" else getattr(p, d.field))
-                           for d in SPACES[name].dims}
+                           for d in cfg.space.dims}
     elif name == "ferrarese":
         from estimators.ferrarese import FerrareseParams
 
         p = FerrareseParams.thesis()
-        refs["thesis"] = {"q_att": p.q_att, "q_gyro_bias": p.q_gyro_bias}
+        refs["thesis"] = {d.field: float(getattr(p, d.field)) for d in cfg.space.dims}
     ref_trials = run.evaluate([(f"ref/{k}", v) for k, v in refs.items()], "reference", None)
     before = ref_trials[0]
     methods = {}
@@ -754,7 +805,8 @@ def run_tune(cfg: TuneConfig, executor, resume: bool = False, stop_after=None, p
     best = methods[best_method]
     summary = {
         "filter": name,
-        "cost_function": COST_TEXT[name],
+        "cost": cfg.cost,
+        "cost_function": cost_text(name, cfg.cost),
         "seed": cfg.seed,
         "trials_per_method": cfg.trials,
         "flights": [_public(f) for f in flights],
@@ -775,7 +827,7 @@ def run_tune(cfg: TuneConfig, executor, resume: bool = False, stop_after=None, p
     best_file.write_text(json.dumps({
         "filter": name, "params_class": f"{params_class(name).__module__}.{params_class(name).__name__}",
         "params": best["best_params"], "cost": best["best_cost"], "cost_before": before["cost"],
-        "cost_function": COST_TEXT[name],
+        "cost_kind": cfg.cost, "cost_function": cost_text(name, cfg.cost),
         "usage": "dataclasses.replace(<params class>(), **params); quadsitl.tune.load_params_file(path)",
     }, indent=1), encoding="utf-8")
     summary["best_params_file"] = best_file.name
@@ -803,7 +855,7 @@ def plot_landscape(cfg: TuneConfig, summary: dict) -> list:
     data = json.loads(cfg.results_path.read_text(encoding="utf-8"))
     trials = [t for t in data["trials"] if t["method"] != "reference"]
     name = cfg.filter
-    dims = SPACES[name].dims
+    dims = cfg.space.dims
     out = Path(cfg.out_dir)
     files = []
     groups = {}
@@ -825,7 +877,7 @@ def plot_landscape(cfg: TuneConfig, summary: dict) -> list:
         ax.set_ylim(min(costs.min() if len(costs) else 0, summary["cost_after"]) * 0.95,
                     max(top, summary["cost_before"]) * 1.1)
         ax.grid(True, which="both", alpha=0.3)
-    axes[0][0].set_ylabel(f"cost {COST_TEXT[name]}")
+    axes[0][0].set_ylabel(f"cost {cost_text(name, cfg.cost)}")
     axes[0][-1].legend(fontsize=7)
     fig.suptitle(f"{name}: cost over {summary['n_flights']} flight(s), before {summary['cost_before']:.4g}, "
                  f"after {summary['cost_after']:.4g}", fontsize=10)
@@ -859,7 +911,8 @@ def plot_landscape(cfg: TuneConfig, summary: dict) -> list:
 
 
 __all__ = [
-    "TuneError", "Dim", "Space", "SPACES", "COST_TEXT", "FILTER_NAMES", "TuneConfig", "Runner", "params_class",
+    "TuneError", "Dim", "Space", "SPACES", "SPACES_THESIS", "COSTS", "COST_TEXT", "space_for", "cost_text",
+    "FILTER_NAMES", "TuneConfig", "Runner", "params_class",
     "make_params", "default_values", "load_params_file", "flight_specs", "cache_path", "record_cached_flight",
     "prepare_flight", "load_flight", "run_attitude", "run_attitude_runs", "run_position", "attitude_metrics",
     "cost_of", "evaluate_task", "SerialExecutor", "make_executor", "staged_search", "de_search", "run_tune",

@@ -146,3 +146,40 @@ def test_report_json_shape():
     assert doc["attitude_rmse_deg_calibrated"][b10]["dcm"]["yaw"] < doc["attitude_rmse_deg"][b10]["dcm"]["yaw"]
     judged = {t["what"].split()[1] for t in doc["targets"]}  # "thesis  dcm+cal  attitude ..."
     assert {"dcm", "dcm+gps", "dcm+cal", "dcm+cal+gps"} <= judged
+
+
+def test_report_filter_params_reach_every_table_but_3_1():
+    # GIVEN one short flight, WHEN the report's worker runs with DCM's kp changed (a `tune`
+    # result's kind of override), THEN DCM's rows change in every attitude table, the other
+    # filters' rows and Suh's table 3.1 presets are bit-identical (same flight, same inputs)
+    from estimators.dcm import DcmParams
+    from quadsitl.commands.report import fly_one
+
+    a = fly_one(("thesis", 1, 20.0, False, False, 2.0))
+    b = fly_one(("thesis", 1, 20.0, False, False, 2.0, {"dcm": DcmParams(kp=0.05)}))
+    for key in ("attitude", "attitude_gps_accel", "attitude_calibrated", "attitude_calibrated_gps_accel"):
+        assert a[key]["dcm"] != b[key]["dcm"]
+        for n in ("madgwick", "suh", "ferrarese"):
+            assert a[key][n] == b[key][n]
+    assert a["suh"] == b["suh"]
+    assert a["position"]["ardupilot"] != b["position"]["ardupilot"]  # ArduPilot's runs on the DCM
+
+
+def test_report_params_files_and_tuning_are_documented(tmp_path):
+    from quadsitl.cli import main
+
+    best = tmp_path / "best_dcm.json"
+    best.write_text(json.dumps({"filter": "dcm", "params": {"kp": 0.08}}))
+    res = CliRunner().invoke(main, ["report", "--seeds", "1", "--duration", "16", "--json", "--workers", "1",
+                                    "--no-plots", "--no-compass-cal", "--gyro-cal", "0", "--tuning", "flight",
+                                    "--params", str(best)])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout if hasattr(res, "stdout") else res.output)
+    fp = doc["filter_params"]
+    assert fp["tuning"] == "flight" and fp["params_files"] == [str(best)]
+    assert fp["changed_from_defaults"]["dcm"] == {"kp": 0.08}
+    assert fp["changed_from_defaults"]["suh"] == {"accel_noise_var": 10.0}  # --tuning flight
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"filter": "dcm", "params": {"no_such_gain": 1.0}}))
+    res = CliRunner().invoke(main, ["report", "--seeds", "1", "--params", str(bad)])
+    assert res.exit_code == 2 and "no_such_gain" in res.output

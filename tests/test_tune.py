@@ -91,6 +91,36 @@ def test_cost_definitions():
     assert tune.cost_of("kalman", {"pos_rmse_m": [3.0, 4.0, 0.0]}) == pytest.approx(5.0)
 
 
+def test_thesis_cost_is_the_worst_axis_against_the_flights_table():
+    # cost="thesis": per flight the worst axis of RMSE / the thesis's figure for that filter on
+    # that flight's scenario (table 3.2 for thesis, 3.3 for thesis-bias10); DCM's table 3.2 row
+    # is roll 1.899, pitch 0.857, yaw 2.541, so [0.95, 0.857, 1.2705] is (0.5, 1.0, 0.5): 1.0
+    m = {"att_rmse_deg": [0.9495, 0.857, 1.2705], "gyro_bias_rmse": [1.0] * 3}
+    assert tune.cost_of("dcm", m, "thesis", "thesis") == pytest.approx(1.0)
+    # the same figures against table 3.3 (roll 2.398, pitch 1.843, yaw 4.929): worst is pitch
+    assert tune.cost_of("dcm", m, "thesis", "thesis-bias10") == pytest.approx(0.857 / 1.843)
+    with pytest.raises(tune.TuneError):
+        tune.cost_of("dcm", m, "thesis", "hover")  # no thesis figure for that scenario
+    with pytest.raises(tune.TuneError):
+        tune.TuneConfig(filter="kalman", trials=6, cost="thesis")  # tables 3.2-3.3 are attitude
+    with pytest.raises(tune.TuneError):
+        tune.TuneConfig(filter="dcm", trials=6, cost="rmse")
+    # the thesis space also searches the measurement noise that sets the tilt error in flight
+    assert [d.field for d in tune.space_for("suh", "thesis").dims][-1] == "accel_noise_var"
+    assert [d.field for d in tune.space_for("ferrarese", "thesis").dims][-1] == "meas_var"
+
+
+def test_thesis_cost_through_a_cached_flight(flights):
+    # the evaluation's cost is the metrics' worst ratio for the flight's own scenario
+    fl = flights[1]  # thesis-bias10
+    r = tune.evaluate_task("suh", tune.default_values("suh", "thesis"), fl, "thesis")
+    from quadsitl.thesis_tables import THESIS_ATTITUDE_RMSE_DEG as T
+
+    ref = T["thesis-bias10"]["suh"]
+    want = max(a / ref[k] for a, k in zip(r["metrics"]["att_rmse_deg"], ("roll", "pitch", "yaw")))
+    assert r["cost"] == pytest.approx(want, rel=1e-12)
+
+
 # ---------------------------------------------------------------------- determinism, resume
 
 

@@ -9,27 +9,13 @@ import sys
 
 import click
 
+from quadsitl.thesis_tables import THESIS_ATTITUDE_RMSE_DEG as THESIS_ATT  # tables 3.2 / 3.3
+
 SCENARIOS = ("thesis", "thesis-bias10")
 FILTERS = ("dcm", "madgwick", "suh", "ferrarese")
 AXES = ("roll", "pitch", "yaw")
 PAXES = ("north", "east", "down")
 
-# THESIS.md section 3, tables 3.2 / 3.3, printed in the thesis's column order pitch, roll, yaw;
-# stored here by axis name.
-THESIS_ATT = {
-    "thesis": {
-        "dcm": {"pitch": 0.857, "roll": 1.899, "yaw": 2.541},
-        "madgwick": {"pitch": 1.552, "roll": 2.811, "yaw": 3.906},
-        "suh": {"pitch": 0.832, "roll": 1.816, "yaw": 3.413},
-        "ferrarese": {"pitch": 0.906, "roll": 1.158, "yaw": 2.338},
-    },
-    "thesis-bias10": {
-        "dcm": {"pitch": 1.843, "roll": 2.398, "yaw": 4.929},
-        "madgwick": {"pitch": 1.605, "roll": 2.910, "yaw": 3.170},
-        "suh": {"pitch": 1.357, "roll": 2.187, "yaw": 3.761},
-        "ferrarese": {"pitch": 0.938, "roll": 1.152, "yaw": 2.397},
-    },
-}
 # Table 3.1 (x, y, z read as roll, pitch, yaw: the thesis does not name them).
 THESIS_SUH = {
     "original": {"attitude_rmse_deg": {"roll": 0.750, "pitch": 1.844, "yaw": 2.607},
@@ -47,10 +33,12 @@ KALMAN_VS_GPS = 0.8
 PLOT_RATE_HZ = 25.0
 
 
-def _with_gps_accel(on: bool):
+def _with_gps_accel(on: bool, base: dict | None = None):
+    """The filters' parameters (``base``: name -> params dataclass, defaults where absent) with
+    every filter's GPS-acceleration switch set to ``on``."""
     from quadsitl.estimation import params_with_gps_accel
 
-    return params_with_gps_accel({}, FILTERS, on)
+    return params_with_gps_accel(base or {}, FILTERS, on)
 
 
 def _suh_row(res, name="suh"):
@@ -88,14 +76,17 @@ def _decimate(res, step):
 
 def fly_one(task: tuple) -> dict:
     """Worker: one scenario and seed, every configuration the report needs.  ``task`` is
-    (scenario, seed, duration or None, want_plot[, compass_cal[, gyro_cal_s]]); with
+    (scenario, seed, duration or None, want_plot[, compass_cal[, gyro_cal_s[, params]]]); with
     ``compass_cal`` (default False, the report's option defaults it on) the scenario's ground
     compass dance is run and every core starts from its hard-iron fit
     (``CoreConfig.mag_offsets_t``); ``gyro_cal_s`` > 0 gives every core the at-rest gyro
-    calibration (``CoreConfig.rest_calibration_s``); the flight itself is the same either way."""
+    calibration (``CoreConfig.rest_calibration_s``); ``params`` (filter name -> params dataclass,
+    default none = every filter's defaults) is what the filters run with in every table but
+    Suh's table 3.1 (whose presets are the point); the flight itself is the same either way."""
     scenario_name, seed, duration, want_plot = task[:4]
     compass_cal = bool(task[4]) if len(task) > 4 else False
     gyro_cal_s = float(task[5]) if len(task) > 5 else 0.0
+    fparams = dict(task[6]) if len(task) > 6 and task[6] else {}
     from functools import partial
 
     from estimators.suh import SuhParams
@@ -120,11 +111,11 @@ def fly_one(task: tuple) -> dict:
     calibrated = cal is not None or gyro_cal_s > 0.0
     rec = ev.record_flight(sc)
     base = ev.replay(rec, Core(attitude=FILTERS, position="kalman", gps_accel=False,
-                               params=_with_gps_accel(False)))
+                               params=_with_gps_accel(False, fparams)))
     acc = ev.replay(rec, Core(attitude=FILTERS, position="kalman", gps_accel=True,
-                              params=_with_gps_accel(True)))
+                              params=_with_gps_accel(True, fparams)))
     # the thesis's ArduPilot position estimate also runs on the DCM attitude
-    ap = ev.replay(rec, Core(attitude=("dcm",), position="ardupilot", params=_with_gps_accel(False)))
+    ap = ev.replay(rec, Core(attitude=("dcm",), position="ardupilot", params=_with_gps_accel(False, fparams)))
     out = {
         "scenario": scenario_name, "seed": int(seed),
         "attitude": {n: ev.attitude_rmse_deg(base, n) for n in FILTERS},
@@ -135,8 +126,10 @@ def fly_one(task: tuple) -> dict:
         "velocity": {"ardupilot": ev.velocity_rmse_mps(ap), "kalman": ev.velocity_rmse_mps(base)},
     }
     if calibrated:
-        cb = ev.replay(rec, Cal(attitude=FILTERS, position="kalman", gps_accel=False, params=_with_gps_accel(False)))
-        ca = ev.replay(rec, Cal(attitude=FILTERS, position="kalman", gps_accel=True, params=_with_gps_accel(True)))
+        cb = ev.replay(rec, Cal(attitude=FILTERS, position="kalman", gps_accel=False,
+                                params=_with_gps_accel(False, fparams)))
+        ca = ev.replay(rec, Cal(attitude=FILTERS, position="kalman", gps_accel=True,
+                                params=_with_gps_accel(True, fparams)))
         out["attitude_calibrated"] = {n: ev.attitude_rmse_deg(cb, n) for n in FILTERS}
         out["attitude_calibrated_gps_accel"] = {n: ev.attitude_rmse_deg(ca, n) for n in FILTERS}
     if cal is not None:
@@ -216,6 +209,13 @@ def render_text(summary: dict) -> str:
     g = summary.get("gyro_cal_s", 0.0)
     out.append(f"at-rest gyro calibration in the calibrated tables: up to {g:g} s, closed at lift-off (--gyro-cal)"
                if g else "no at-rest gyro calibration (--gyro-cal 0)")
+    fp = summary.get("filter_params")
+    if fp:
+        ch = "; ".join(f"{k} " + ", ".join(f"{f}={v:.4g}" if isinstance(v, float) else f"{f}={v}"
+                                          for f, v in d.items()) for k, d in fp["changed_from_defaults"].items())
+        out.append(f"filter parameters: --tuning {fp['tuning']}"
+                   + (f", --params {' '.join(fp['params_files'])}" if fp["params_files"] else "")
+                   + (f" (changed from the defaults: {ch})" if ch else " (every filter's defaults)"))
     out.append("the thesis's tables (first two) leave the residual biases to the filters; the calibrated "
                "tables are the vehicle as flown (pre-flight calibrations)")
     for key, title in ATTITUDE_TABLES:
@@ -344,6 +344,20 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
     return paths
 
 
+def _params_doc(tuning: str, params_files, base: dict) -> dict:
+    """What the filters ran with: the --tuning choice, the files, and per filter the fields that
+    differ from its defaults."""
+    import dataclasses
+
+    changed = {}
+    for name, p in sorted(base.items()):
+        d = type(p)()
+        diff = {f.name: getattr(p, f.name) for f in dataclasses.fields(p) if getattr(p, f.name) != getattr(d, f.name)}
+        if diff:
+            changed[name] = diff
+    return {"tuning": tuning, "params_files": [str(f) for f in params_files], "changed_from_defaults": changed}
+
+
 # ------------------------------------------------------------------------------------ command
 
 
@@ -369,7 +383,15 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
                    "(CoreConfig.rest_calibration_s); the window closes when the vehicle moves "
                    "(lift-off: about 0.8 s in the thesis scenarios). With --no-compass-cal and 0: "
                    "no calibrated tables.")
-def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, gyro_cal_s):
+@click.option("--tuning", type=click.Choice(["defaults", "flight"]), default="defaults", show_default=True,
+              help="Filter parameters of every table but 3.1: defaults = each filter's own (the "
+                   "thesis's comparison); flight = the closed-loop tuning fly/estimate/replay use "
+                   "(Suh R_a 10, Madgwick beta 0.01; docs/kalman_attitude.md section 3).")
+@click.option("--params", "params_files", multiple=True, type=click.Path(exists=True, dir_okay=False),
+              help="Filter parameters from `quadsitl tune` (best_<filter>.json), repeatable; they "
+                   "override --tuning for their filter (e.g. a `tune --cost thesis` result: "
+                   "docs/tune.md).")
+def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, gyro_cal_s, tuning, params_files):
     """Fly `thesis` and `thesis-bias10` over N seeds (controller on the truth, as the thesis) and
     print the attitude (tables 3.2/3.3, with and without the GPS-acceleration correction),
     Suh-tuning (table 3.1) and position (table 3.4) RMSE beside the thesis's figures, and which
@@ -377,7 +399,12 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
     table 3.3 means to); the calibrated tables beside them start every core from the vehicle's
     pre-flight compass and gyro calibrations.  Progress goes to stderr; a full report takes
     minutes."""
-    tasks = [(sc, s, duration, s == 1 and not no_plots, compass_cal, gyro_cal_s)
+    from quadsitl.commands.estimate import load_params
+    from quadsitl.estimation import FLIGHT_PARAMS
+
+    base = dict(FLIGHT_PARAMS) if tuning == "flight" else {}
+    base.update(load_params(params_files))  # exit 2 on a bad file
+    tasks = [(sc, s, duration, s == 1 and not no_plots, compass_cal, gyro_cal_s, base)
              for sc in SCENARIOS for s in range(1, seeds + 1)]
     results = []
     err = click.get_text_stream("stderr")
@@ -396,6 +423,7 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
                     bar.update(1)
     summary = summarize(results, duration if duration is not None else 250.0)
     summary["gyro_cal_s"] = gyro_cal_s
+    summary["filter_params"] = _params_doc(tuning, params_files, base)
     plot_data = {r["scenario"]: r["plot"] for r in results if "plot" in r}
     written = []
     if plot_data:
@@ -406,7 +434,7 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
     if as_json:
         keys = ("attitude_rmse_deg", "attitude_rmse_deg_gps_accel", "attitude_rmse_deg_calibrated",
                 "attitude_rmse_deg_calibrated_gps_accel", "suh_table_3_1", "position_rmse_m",
-                "velocity_rmse_mps", "seeds", "duration_s", "compass_cal", "gyro_cal_s")
+                "velocity_rmse_mps", "seeds", "duration_s", "compass_cal", "gyro_cal_s", "filter_params")
         doc = {k: summary[k] for k in keys if k in summary}
         doc["targets"] = [{"met": ok, "what": line} for ok, line in _targets(summary)]
         click.echo(json.dumps(doc, indent=2, sort_keys=True))

@@ -11,7 +11,11 @@ import click
 COSTS_HELP = (
     "Costs (mean over the flights; |.| = norm over the 3 axes of the per-axis RMSE from the end of "
     "take-off; attitude deg, biases SI): suh 5|att| + |b_a| + 20|b_g| (thesis eq. 3.21); ferrarese "
-    "5|att| + 20|b_g|; dcm, madgwick |att| + 20|b_g|; kalman |p| (m, on the DCM attitude)."
+    "5|att| + 20|b_g|; dcm, madgwick |att| + 20|b_g|; kalman |p| (m, on the DCM attitude). "
+    "--cost thesis (attitude filters): per flight the worst axis's RMSE / the thesis's table 3.2 "
+    "(thesis) or 3.3 (thesis-bias10) figure for that filter, "
+    "so below 1 = the report's target met on average; it also searches the measurement noise "
+    "(Suh R_a, Ferrarese meas_var)."
 )
 
 
@@ -51,13 +55,15 @@ COSTS_HELP = (
 @click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None,
               help="Directory of the cached flights (.npz)  [default: OUT/cache].")
 @click.option("--no-plots", is_flag=True, help="Skip the PNG figures.")
+@click.option("--cost", type=click.Choice(["filter", "thesis"]), default="filter", show_default=True,
+              help="'filter': the filter's own cost (above); 'thesis': worst axis / thesis figure.")
 def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resume, method, duration, flights,
-            stop_after, cache_dir, no_plots):
+            stop_after, cache_dir, no_plots, cost):
     from quadsitl import tune
 
     try:
         cfg = tune.TuneConfig(filter=filter_name, trials=trials, seed=seed, flights=flights, duration_s=duration,
-                              method=method, out_dir=out_dir, cache_dir=cache_dir)
+                              method=method, out_dir=out_dir, cache_dir=cache_dir, cost=cost)
         ex, close = tune.make_executor(executor, workers)
     except tune.TuneError as exc:
         raise click.UsageError(str(exc)) from None
