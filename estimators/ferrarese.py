@@ -57,7 +57,7 @@ class FerrareseParams:
 
     q_att: float = 1e-8
     """q1, process-noise intensity of each quaternion component, 1/s: the gyro noise through
-    q_dot = 1/2 Xi(q) w, 0.25 R_g T_s = 0.25 * 1e-5 * 0.004 (docs/kalman_attitude.md 2.5); the
+    q_dot = 1/2 Xi(q) w, 0.25 R_g T_s = 0.25 * 1e-5 * 0.004 (docs/kalman_attitude.md 2.7); the
     thesis's 0.0005 (:meth:`thesis`) makes the filter follow each TRIAD sample (0.1 s)."""
     q_gyro_bias: float = 1e-10
     """q2, gyro-bias random-walk intensity, (rad/s)^2/s (constant bias; thesis 4e-6)."""
@@ -318,7 +318,6 @@ class FerrareseFilter:
         self._m_n = tuple(float(v) for v in m)
         self._down_n = (0.0, 0.0, 1.0)
         self._nbasis = _basis(self._down_n, self._m_n, p.triad_min_sin)
-        self._tilt_nbasis = _basis(self._down_n, self._m_n, 1e-6)  # constant in _tilt_measurement
         self._qdiag = np.array([p.q_att] * 4 + [p.q_gyro_bias] * 3)
         self._P0 = np.diag([p.init_att_std**2] * 4 + [p.init_gyro_bias_std**2] * 3)
         self._R = p.meas_var * _I4
@@ -503,20 +502,39 @@ class FerrareseFilter:
         return M
 
     def _tilt_measurement(self, qp, down_b, down_n):
-        """TRIAD with the predicted field direction (body) as the secondary vector."""
+        """The tilt-only pseudo-measurement: the prediction turned by the smallest rotation
+        (earth frame, about ``R(qp) down_b x down_n``) that brings the measured down onto
+        ``down_n``. Its axis is horizontal, so it carries no heading; a TRIAD with the predicted
+        field as the secondary vector (the form before 2026-12-12) adds a turn about the
+        measured down of about the tilt innovation times tan(dip) (1.8 at 60.7 deg), and the
+        part of that turn off the yaw tangent leaked into roll/pitch: in flight, where the
+        innovation is the vehicle's own tilt (the accelerometer reads thrust), it tripled the
+        roll/pitch error (docs/kalman_attitude.md 2.6). ``None`` when degenerate."""
         w, x, y, z = qp
-        mn = self._m_n
-        # C m_n = R_nb' m_n
-        mb = (
-            (1 - 2 * (y * y + z * z)) * mn[0] + 2 * (x * y + w * z) * mn[1] + 2 * (x * z - w * y) * mn[2],
-            2 * (x * y - w * z) * mn[0] + (1 - 2 * (x * x + z * z)) * mn[1] + 2 * (y * z + w * x) * mn[2],
-            2 * (x * z + w * y) * mn[0] + 2 * (y * z - w * x) * mn[1] + (1 - 2 * (x * x + y * y)) * mn[2],
-        )
-        try:
-            nb = self._tilt_nbasis if down_n is self._down_n else _basis(down_n, mn, 1e-6)
-            return triad_from_bases(_basis(down_b, mb, 1e-6), nb)
-        except _Degenerate:
+        bx, by, bz = down_b
+        # d = R(qp) down_b: the measured down in the earth frame
+        dx = (1 - 2 * (y * y + z * z)) * bx + 2 * (x * y - w * z) * by + 2 * (x * z + w * y) * bz
+        dy = 2 * (x * y + w * z) * bx + (1 - 2 * (x * x + z * z)) * by + 2 * (y * z - w * x) * bz
+        dz = 2 * (x * z - w * y) * bx + 2 * (y * z + w * x) * by + (1 - 2 * (x * x + y * y)) * bz
+        nd = math.sqrt(dx * dx + dy * dy + dz * dz)
+        ex, ey, ez = down_n
+        ne = math.sqrt(ex * ex + ey * ey + ez * ez)
+        if nd == 0.0 or ne == 0.0:
             return None
+        dx, dy, dz = dx / nd, dy / nd, dz / nd
+        ex, ey, ez = ex / ne, ey / ne, ez / ne
+        # half-angle quaternion of the rotation taking d onto e: [1 + d.e, d x e], normalised
+        r0 = 1.0 + dx * ex + dy * ey + dz * ez
+        if r0 < 1e-6:  # measured down opposite the reference: no unique smallest rotation
+            return None
+        r1, r2, r3 = dy * ez - dz * ey, dz * ex - dx * ez, dx * ey - dy * ex
+        rn = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3)
+        r0, r1, r2, r3 = r0 / rn, r1 / rn, r2 / rn, r3 / rn
+        # z = r (x) qp: R(z) = R(r) R(qp)
+        return (r0 * w - r1 * x - r2 * y - r3 * z,
+                r0 * x + r1 * w + r2 * z - r3 * y,
+                r0 * y - r1 * z + r2 * w + r3 * x,
+                r0 * z + r1 * y - r2 * x + r3 * w)
 
     def _fuse(self, qp, b, M, z, yaw_free: bool) -> None:
         p = self.params

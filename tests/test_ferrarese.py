@@ -227,6 +227,29 @@ def test_accel_only_update_holds_tilt_without_claiming_heading():
     assert res[True][1] >= 0.9 * res[False][1]
 
 
+@pytest.mark.parametrize("tilt", [(0.26, 0.0), (0.0, 0.26), (0.18, 0.18)])
+def test_tilt_pseudo_measurement_turns_about_a_horizontal_axis_only(tilt):
+    # A multirotor tilted by ~15 deg whose accelerometer reads thrust (body z: "level") gives a
+    # 15 deg tilt innovation. The accel-only pseudo-measurement is then the prediction turned by
+    # the smallest rotation onto the measured down: its axis is horizontal (no earth-z part, to
+    # rounding), and it is exactly the tilt innovation (15 deg). The former TRIAD with the
+    # predicted field as secondary turned ~tan(dip) times that about the measured down as well.
+    roll, pitch = tilt
+    qp = F.quat_from_euler(roll, pitch, 0.5)
+    f = FerrareseFilter(q0=qp)
+    down_b = (0.0, 0.0, 9.80665)  # -accel of a thrust-only reading
+    z = np.array(f._tilt_measurement(tuple(qp), down_b, (0.0, 0.0, 1.0)))
+    d = F.quat_mul(z, F.quat_conj(qp))  # earth-frame rotation from the prediction to z
+    d *= np.sign(d[0])
+    angle = 2.0 * np.arctan2(np.linalg.norm(d[1:]), d[0])
+    tilt_angle = np.arccos(np.cos(roll) * np.cos(pitch))  # angle between body z and down
+    assert angle == pytest.approx(tilt_angle, abs=1e-12)
+    assert abs(d[3]) < 1e-15  # no rotation about earth down
+    # and the result's body z is down: the measured down is honoured exactly
+    R = Rotation.from_quat(np.r_[z[1:], z[0]]).as_matrix()
+    np.testing.assert_allclose(R @ np.array([0.0, 0.0, 1.0]), [0.0, 0.0, 1.0], atol=1e-14)
+
+
 def test_gps_acceleration_removes_the_disturbance():
     # an unmodelled 4 m/s^2 north acceleration for 1 s tilts the apparent vertical by 22 deg;
     # with accel_ref_n and use_gps_accel the TRIAD primary reference is g_n - a_n, exact, so
