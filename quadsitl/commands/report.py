@@ -59,7 +59,7 @@ def _suh_row(res, name="suh"):
 
 def _decimate(res, step):
     """The arrays the plots need, at PLOT_RATE_HZ, as plain numpy (picklable, small)."""
-    from quadsitl.frames import quat_to_euler
+    from quadsitl.frames import euler_error, quat_to_euler
 
     import numpy as np
 
@@ -67,6 +67,7 @@ def _decimate(res, step):
         "t_s": res.t_s[::step],
         "euler_true_deg": np.degrees(quat_to_euler(res.q_true[::step])),
         "euler_est_deg": {n: np.degrees(quat_to_euler(q[::step])) for n, q in res.q_est.items()},
+        "euler_err_deg": {n: np.degrees(euler_error(q[::step], res.q_true[::step])) for n, q in res.q_est.items()},
         "p_true": res.p_true[::step], "v_true": res.v_true[::step],
         "p_kalman": res.p_est[::step], "v_kalman": res.v_est[::step],
         "gps_t_s": res.gps_t_s, "gps_p_n": res.gps_p_n, "gps_v_n": res.gps_v_n,
@@ -321,6 +322,8 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
         fig.savefig(p, dpi=80)
         plt.close(fig)
         paths.append(p)
+        if "euler_err_deg" in d:
+            paths.append(_plot_attitude_errors(plt, sc, d, out_dir))
         for kind, unit in (("p", "m"), ("v", "m/s")):
             fig, axs = plt.subplots(3, 1, figsize=(12, 8), sharex=True)
             for j, a in enumerate(PAXES):
@@ -342,6 +345,41 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
             paths.append(p)
     _ = np
     return paths
+
+
+def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
+    """Estimate minus truth per axis, every filter on one panel per axis (seed 1, the thesis's
+    setting), with each filter's RMSE from the mission start and the thesis's figure in the
+    legend: where the error comes from (take-off, the pre-calibration compass, manoeuvres)."""
+    import numpy as np
+
+    t = d["t_s"]
+    m = t >= d["mission_start_s"]
+    fig, axs = plt.subplots(3, 1, figsize=(13, 8.5), sharex=True)
+    colors = {"dcm": "tab:orange", "madgwick": "tab:green", "suh": "tab:purple", "ferrarese": "tab:blue"}
+    for j, a in enumerate(AXES):
+        ax = axs[j]
+        for f in FILTERS:
+            e = d["euler_err_deg"][f][:, j]
+            rms = float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else float("nan")
+            ax.plot(t, e, "-", lw=0.7, color=colors[f],
+                    label=f"{f}: RMSE {rms:.2f} (thesis {THESIS_ATT[sc][f][a]:.2f})")
+        ax.axvline(d["mission_start_s"], color="0.6", lw=0.6)
+        ax.axhline(0.0, color="k", lw=0.5)
+        lim = max(2.0, float(np.nanpercentile(np.abs(np.concatenate(
+            [d["euler_err_deg"][f][m, j] for f in FILTERS])), 99.5)) * 1.2) if m.any() else 5.0
+        ax.set_ylim(-lim, lim)
+        ax.set_ylabel(f"{a} error, deg")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7, ncol=2)
+    axs[-1].set_xlabel("t, s")
+    fig.suptitle(f"{sc}: attitude error, estimate - truth (seed 1, the thesis's setting); grey line: "
+                 "mission start, RMSE from there")
+    fig.tight_layout()
+    p = os.path.join(out_dir, f"attitude_error_{sc}.png")
+    fig.savefig(p, dpi=80)
+    plt.close(fig)
+    return p
 
 
 def _params_doc(tuning: str, params_files, base: dict) -> dict:
