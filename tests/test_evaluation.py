@@ -183,3 +183,19 @@ def test_report_params_files_and_tuning_are_documented(tmp_path):
     bad.write_text(json.dumps({"filter": "dcm", "params": {"no_such_gain": 1.0}}))
     res = CliRunner().invoke(main, ["report", "--seeds", "1", "--params", str(bad)])
     assert res.exit_code == 2 and "no_such_gain" in res.output
+
+
+def test_report_plots_are_written(tmp_path):
+    # the report's figures from one short flight: every PNG named, a real PNG, not empty
+    pytest.importorskip("matplotlib")
+    from quadsitl.commands.report import fly_one, make_plots
+
+    r = fly_one(("thesis", 1, 16.0, True))
+    paths = make_plots({"thesis": r["plot"]}, str(tmp_path))
+    names = sorted(p.rsplit("/", 1)[-1] for p in paths)
+    assert names == ["attitude_error_thesis.png", "attitude_thesis.png", "position_thesis.png",
+                     "velocity_thesis.png"]
+    for p in paths:
+        with open(p, "rb") as fh:
+            head = fh.read(8)
+        assert head == b"\x89PNG\r\n\x1a\n"
