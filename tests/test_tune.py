@@ -198,3 +198,30 @@ def test_dask_local_cluster_gives_the_same_result(tmp_path, cache_dir, flights):
                      "--workers", "2"))
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout) == json.loads(ref.stdout)
+
+
+def test_thesis_cost_run_searches_the_measurement_noise(tmp_path, cache_dir, flights):
+    # a whole --cost thesis run on Ferrarese (3 dimensions with meas_var): the best file carries
+    # the three fields and the cost kind, every trial's cost is its flights' worst axis ratio,
+    # and a --resume of it under the filter's own cost is refused (another configuration)
+    args = ["--filter", "ferrarese", "--trials", "6", "--duration", str(DURATION), "--flights", "2", "--seed", "3",
+            "--out", str(tmp_path / "o"), "--cache", str(cache_dir), "--json", "--no-plots", "--cost", "thesis"]
+    r = _cli(args)
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout)
+    assert summary["cost"] == "thesis" and set(summary["best_params"]) == {"q_att", "q_gyro_bias", "meas_var"}
+    best = json.loads((tmp_path / "o" / "best_ferrarese.json").read_text())
+    assert best["cost_kind"] == "thesis" and set(best["params"]) == {"q_att", "q_gyro_bias", "meas_var"}
+    from quadsitl.thesis_tables import THESIS_ATTITUDE_RMSE_DEG as T
+
+    trials = json.loads((tmp_path / "o" / "tune_ferrarese.json").read_text())["trials"]
+    assert len(trials) >= 12
+    run_flights = tune.flight_specs(3, 2, DURATION, cache_dir)  # the run's own (--seed 3)
+    for t in trials[:3]:
+        ev = [tune.evaluate_task("ferrarese", t["params"], fl) for fl in run_flights]
+        want = [max(a / T[fl["scenario"]]["ferrarese"][k] for a, k in zip(e["metrics"]["att_rmse_deg"],
+                                                                          ("roll", "pitch", "yaw")))
+                for e, fl in zip(ev, run_flights)]
+        assert t["flight_costs"] == pytest.approx(want, rel=1e-12)
+    other = _cli([a for a in args if a not in ("--cost", "thesis")] + ["--resume"])
+    assert other.exit_code != 0
