@@ -161,6 +161,23 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
         click.echo(f"quadsitl sim: {exc}", err=True)
         sys.exit(2)
     interrupted = False
+    # Ctrl-C asks the node to stop after the frame in hand (a flag, checked every frame), so it
+    # cannot be lost inside a library call that swallows KeyboardInterrupt (pymavlink has bare
+    # excepts); a second Ctrl-C interrupts at once.
+    hits = []
+
+    def _on_sigint(signum, frame):
+        hits.append(signum)
+        if len(hits) > 1:
+            raise KeyboardInterrupt
+        node.stop()
+
+    import signal
+    import threading
+
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():
+        old_handler = signal.signal(signal.SIGINT, _on_sigint)
     try:
         stats = node.run()
     except LockstepTimeout as exc:
@@ -170,12 +187,15 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
         interrupted = True
         stats = node.stats
     finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
         if tlog is not None:
             tlog.close()
         if link is not None:
             link.close()
         if nmea is not None:
-            nmea.close(linger_s=0.0 if interrupted else 1.0)
+            nmea.close(linger_s=0.0 if interrupted or hits else 1.0)
+    interrupted = interrupted or bool(hits)
     summary = {
         "scenario": sc.name,
         "frames": stats.frames,
