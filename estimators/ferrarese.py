@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt  # noqa: F401
-from estimators.common import AveragedGpsGravity
+from estimators.common import AveragedGpsGravity, quat_to_rows
 from quadsitl.frames import GRAVITY, IDENTITY_Q, mag_field_ned
 
 Q = slice(0, 4)
@@ -512,10 +512,11 @@ class FerrareseFilter:
         roll/pitch error (docs/kalman_attitude.md 2.6). ``None`` when degenerate."""
         w, x, y, z = qp
         bx, by, bz = down_b
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = quat_to_rows(qp)
         # d = R(qp) down_b: the measured down in the earth frame
-        dx = (1 - 2 * (y * y + z * z)) * bx + 2 * (x * y - w * z) * by + 2 * (x * z + w * y) * bz
-        dy = 2 * (x * y + w * z) * bx + (1 - 2 * (x * x + z * z)) * by + 2 * (y * z - w * x) * bz
-        dz = 2 * (x * z - w * y) * bx + 2 * (y * z + w * x) * by + (1 - 2 * (x * x + y * y)) * bz
+        dx = r00 * bx + r01 * by + r02 * bz
+        dy = r10 * bx + r11 * by + r12 * bz
+        dz = r20 * bx + r21 * by + r22 * bz
         nd = math.sqrt(dx * dx + dy * dy + dz * dz)
         ex, ey, ez = down_n
         ne = math.sqrt(ex * ex + ey * ey + ez * ez)
