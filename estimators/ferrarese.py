@@ -70,6 +70,11 @@ class FerrareseParams:
     0.1 (docs/kalman_attitude.md section 3).  The former 1e-3 (sigma 3.6 deg, white) let the bias
     states absorb the lift-off accelerations (0.4 rad/s in 2 s) and lost the vehicle in
     closed loop."""
+    meas_var_yaw: float | None = None
+    """Variance of the TRIAD quaternion along the heading direction on compass samples
+    (``R = r I4 + (r_yaw - r) t t'``, ``t`` the heading tangent of the prediction): the heading
+    comes from the compass, whose error is not the vehicle's acceleration that sets ``meas_var``.
+    ``None``: ``meas_var``, the thesis's ``R = r I4`` (docs/kalman_attitude.md 2.8)."""
     accel_only_update: bool = True
     """Without a fresh magnetometer sample, fuse a tilt-only TRIAD pseudo-measurement
     (``False``: predict only)."""
@@ -107,6 +112,8 @@ class FerrareseParams:
         _positive("q_att", self.q_att, "1/s")
         _positive("q_gyro_bias", self.q_gyro_bias, "(rad/s)^2/s")
         _positive("meas_var", self.meas_var, "(quaternion units)^2")
+        if self.meas_var_yaw is not None:
+            _positive("meas_var_yaw", self.meas_var_yaw, "(quaternion units)^2")
         _positive("init_att_std", self.init_att_std, "(quaternion units)")
         _positive("init_gyro_bias_std", self.init_gyro_bias_std, "rad/s")
         if not (isinstance(self.triad_min_sin, (int, float)) and 0.0 < self.triad_min_sin < 1.0):
@@ -585,15 +592,19 @@ class FerrareseFilter:
             (b00, b01, b02, b03), (b10, b11, b12, b13), (b20, b21, b22, b23), (b30, b31, b32, b33) = (
                 np.linalg.inv(M[:4, :4] + self._R).tolist()
             )
-        if yaw_free:
-            # R = r I + s t t' with s -> infinity (heading unmeasured): the limit of S^-1 is
-            # S0^-1 - S0^-1 t t' S0^-1 / (t' S0^-1 t), and K t -> 0 so K R K' -> r K K'
+        ry = p.meas_var_yaw
+        heading = not yaw_free and ry is not None and ry != r
+        if yaw_free or heading:
+            # R = r I + s t t' (Sherman-Morrison): S^-1 = S0^-1 - g g' s / (1 + s t'g), g = S0^-1 t.
+            # Heading unmeasured (yaw_free): s -> infinity, the coefficient 1 / (t'g), and K t -> 0
+            # so K R K' -> r K K'; a compass sample with meas_var_yaw: s = r_yaw - r
             t0, t1, t2, t3 = yaw_tangent(qp)
             g0 = b00 * t0 + b01 * t1 + b02 * t2 + b03 * t3
             g1 = b10 * t0 + b11 * t1 + b12 * t2 + b13 * t3
             g2 = b20 * t0 + b21 * t1 + b22 * t2 + b23 * t3
             g3 = b30 * t0 + b31 * t1 + b32 * t2 + b33 * t3
-            ts = 1.0 / (t0 * g0 + t1 * g1 + t2 * g2 + t3 * g3)
+            tg = t0 * g0 + t1 * g1 + t2 * g2 + t3 * g3
+            ts = 1.0 / tg if yaw_free else (ry - r) / (1.0 + (ry - r) * tg)
             h0, h1, h2, h3 = g0 * ts, g1 * ts, g2 * ts, g3 * ts
             b00, b01, b02, b03 = b00 - g0 * h0, b01 - g0 * h1, b02 - g0 * h2, b03 - g0 * h3
             b10, b11, b12, b13 = b10 - g1 * h0, b11 - g1 * h1, b12 - g1 * h2, b13 - g1 * h3
@@ -621,6 +632,11 @@ class FerrareseFilter:
         W = J @ (K @ _C_JOSEPH + _E0_JOSEPH)
         N = self._N
         N[:7, :7] = M
+        if heading:
+            tv = np.array((t0, t1, t2, t3))
+            N[7:, 7:] = self._R + (ry - r) * np.outer(tv, tv)
+        elif self.params.meas_var_yaw is not None:
+            N[7:, 7:] = self._R
         P = W @ N @ W.T
         P += P.T
         P *= 0.5

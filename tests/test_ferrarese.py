@@ -250,6 +250,62 @@ def test_tilt_pseudo_measurement_turns_about_a_horizontal_axis_only(tilt):
     np.testing.assert_allclose(R @ np.array([0.0, 0.0, 1.0]), [0.0, 0.0, 1.0], atol=1e-14)
 
 
+def test_heading_variance_on_compass_samples():
+    # R = r I + (r_yaw - r) t t' on compass samples: with r_yaw = r it is the thesis's R = r I4
+    # bit for bit; with a smaller r_yaw a 10 deg heading error closes faster on the same data
+    # while roll/pitch, exact in the measurement, stay put (the extra gain is along the heading
+    # tangent only).
+    dt = 0.01
+    n = int(3 / dt)
+    q_true = F.quat_from_euler(0.05, -0.04, 1.0)
+    rng = np.random.default_rng(SEED + 7)
+    q, gyro, accel, mag = simulate(np.zeros((n, 3)), q_true, dt, rng, mag_every=13)
+    q0 = F.quat_from_euler(0.05, -0.04, 1.0 + np.radians(10.0))
+    base = run(FerrareseFilter(FerrareseParams(), q0=q0), gyro, accel, mag, dt)
+    same = run(FerrareseFilter(FerrareseParams(meas_var_yaw=0.1), q0=q0), gyro, accel,
+               mag, dt)
+    assert np.array_equal(base, same)
+    fast = run(FerrareseFilter(FerrareseParams(meas_var_yaw=1e-3), q0=q0), gyro, accel,
+               mag, dt)
+    e_base = np.degrees(np.abs(F.euler_error(base, q)))
+    e_fast = np.degrees(np.abs(F.euler_error(fast, q)))
+    # r = 0.1 at 7.7 compass samples/s: ~6 deg of the 10 left after 3 s; r_yaw = 1e-3 (100x
+    # the information per sample): below 0.1 deg
+    assert e_base[-1, 2] > 3.0 and e_fast[-1, 2] < 0.1
+    assert e_fast[:, :2].max() < 0.05  # noise-free accelerometer: tilt is measured exactly
+    with pytest.raises(ValueError, match="meas_var_yaw"):
+        FerrareseParams(meas_var_yaw=0.0)
+
+
+def test_heading_variance_update_equals_the_full_matrix_kalman_update():
+    # the Sherman-Morrison form against the textbook update with the 4x4 R written out: one
+    # compass sample from a perturbed state, x = x_pred + M H' (H M H' + R)^-1 (z - q_pred)
+    import copy
+
+    from estimators import ferrarese as fe
+
+    p = FerrareseParams(meas_var_yaw=2e-3, init_att_std=0.1)
+    q_true = F.quat_from_euler(0.2, -0.1, 0.7)
+    f = FerrareseFilter(p, q0=F.quat_from_euler(0.25, -0.05, 0.9))
+    rng = np.random.default_rng(SEED + 8)
+    gyro = np.array([0.01, -0.02, 0.03]) + 0.002 * rng.standard_normal(3)
+    accel = -F.quat_to_dcm(q_true).T @ np.array([0.0, 0.0, 9.80665])
+    mag = F.quat_to_dcm(q_true).T @ M_N
+    g = copy.deepcopy(f)
+    f.update(gyro, accel, mag, 0.01)
+    rate = tuple(gyro - np.array(g._b))
+    M = g._predict_cov(rate, 0.01)
+    qp = np.array(fe.propagate(g._q, rate, 0.01))
+    z = np.array(triad_measurement(tuple(-accel), tuple(mag), (0.0, 0.0, 1.0), g._m_n))
+    z = z if z @ qp >= 0 else -z
+    t = np.array(yaw_tangent(qp))
+    R = p.meas_var * np.eye(4) + (p.meas_var_yaw - p.meas_var) * np.outer(t, t)
+    K = M[:, :4] @ np.linalg.inv(M[:4, :4] + R)
+    x = np.concatenate([qp, g._b]) + K @ (z - qp)
+    np.testing.assert_allclose(f.q_nb, x[:4] / np.linalg.norm(x[:4]), atol=1e-13)
+    np.testing.assert_allclose(f.gyro_bias_b, x[4:], atol=1e-15)
+
+
 def test_gps_acceleration_removes_the_disturbance():
     # an unmodelled 4 m/s^2 north acceleration for 1 s tilts the apparent vertical by 22 deg;
     # with accel_ref_n and use_gps_accel the TRIAD primary reference is g_n - a_n, exact, so
