@@ -199,3 +199,19 @@ def test_report_plots_are_written(tmp_path):
         with open(p, "rb") as fh:
             head = fh.read(8)
         assert head == b"\x89PNG\r\n\x1a\n"
+
+
+def test_progress_writes_log_lines_when_not_a_terminal():
+    # stderr to a file or pipe: click's bar would print only its label until the end; the log
+    # form writes a line per 10 % (and at the end) with the count and the elapsed time
+    import io
+
+    from quadsitl.progress import progress
+
+    buf = io.StringIO()
+    with progress(20, "flights", stream=buf, item_show_func=lambda s: s) as bar:
+        for i in range(20):
+            bar.update(1, f"item {i}")
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith("flights: 2/20 (10 %)") and lines[-1].startswith("flights: 20/20 (100 %)")
+    assert len(lines) == 10 and lines[-1].endswith("item 19")

@@ -31,7 +31,9 @@ def command(repeats, samples, runs, scenario_name, as_json, quiet):
     if quiet:
         result = bench.run_bench(data, repeats=repeats, runs=runs, scenario=scenario_name)
     else:
-        with click.progressbar(length=total, label="measuring", file=click.get_text_stream("stderr")) as bar:
+        from quadsitl.progress import progress
+
+        with progress(total, "measuring") as bar:
             result = bench.run_bench(data, repeats=repeats, runs=runs, scenario=scenario_name, progress=bar.update)
     if as_json:
         click.echo(json.dumps(result, indent=2))

@@ -28,7 +28,9 @@ def command(directory, samples, workers, as_json):
         raise click.ClickException(f"no BROAD .mat trials in {d}")
     fn = partial(broad.evaluate_trial, n_samples=samples)
     results = []
-    with click.progressbar(length=len(paths), label="BROAD trials", file=click.get_text_stream("stderr")) as bar:
+    from quadsitl.progress import progress
+
+    with progress(len(paths), "BROAD trials") as bar:
         if workers == 1:
             for p in paths:
                 results.append(fn(p))

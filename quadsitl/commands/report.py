@@ -445,8 +445,9 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
     tasks = [(sc, s, duration, s == 1 and not no_plots, compass_cal, gyro_cal_s, base)
              for sc in SCENARIOS for s in range(1, seeds + 1)]
     results = []
-    err = click.get_text_stream("stderr")
-    with click.progressbar(length=len(tasks), label="flights", file=err) as bar:
+    from quadsitl.progress import progress
+
+    with progress(len(tasks), "flights") as bar:
         if workers == 1:
             for t in tasks:
                 results.append(fly_one(t))

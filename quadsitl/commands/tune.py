@@ -69,8 +69,9 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
         raise click.UsageError(str(exc)) from None
     n_methods = 2 if method == "both" else 1
     total = trials * n_methods
-    bar = click.progressbar(length=total, label=f"tune {filter_name}", file=sys.stderr, show_eta=True,
-                            show_pos=True, item_show_func=lambda s: s)
+    from quadsitl.progress import progress as progress_bar
+
+    bar = progress_bar(total, f"tune {filter_name}", show_eta=True, show_pos=True, item_show_func=lambda s: s)
     state = {"best": None}
 
     def progress(n, best):

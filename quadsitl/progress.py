@@ -1,0 +1,67 @@
+"""Progress of the long in-process commands (report, tune, broad, bench) on stderr.
+
+On a terminal: click's progress bar. Otherwise (stderr to a log file or a pipe, where click's
+bar prints only its label until the end) one line per step of at least 10 % or every 30 s,
+with the count, the share and the elapsed time, so a log shows how far a long run is."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import click
+
+LOG_STEP = 0.1  # fraction of the work between two log lines
+LOG_EVERY_S = 30.0  # at most this long between two log lines
+
+
+class _LogLines:
+    def __init__(self, length: int, label: str, stream, item_show_func=None):
+        self.length = max(int(length), 1)
+        self.label = label
+        self.stream = stream
+        self.item_show_func = item_show_func
+        self.done = 0
+        self.t0 = time.monotonic()
+        self._step = max(1, round(self.length * LOG_STEP))
+        self._next = self._step
+        self._last_t = self.t0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if exc[0] is None and self.done < self.length:
+            self._line(None)
+        return False
+
+    def update(self, n: int, current_item=None) -> None:
+        self.done += int(n)
+        now = time.monotonic()
+        if self.done >= self._next or now - self._last_t >= LOG_EVERY_S or self.done >= self.length:
+            while self._next <= self.done:
+                self._next += self._step
+            self._last_t = now
+            self._line(current_item)
+
+    def _line(self, item) -> None:
+        extra = ""
+        if item is not None and self.item_show_func is not None:
+            shown = self.item_show_func(item)
+            extra = f"  {shown}" if shown else ""
+        self.stream.write(f"{self.label}: {self.done}/{self.length} ({100.0 * self.done / self.length:.0f} %), "
+                          f"{time.monotonic() - self.t0:.0f} s{extra}\n")
+        self.stream.flush()
+
+
+def progress(length: int, label: str, stream=None, **bar_options):
+    """A context manager with ``update(n[, item])``: click's bar on a terminal, log lines
+    otherwise. ``bar_options`` go to ``click.progressbar`` (``item_show_func`` to both)."""
+    stream = sys.stderr if stream is None else stream
+    isatty = getattr(stream, "isatty", None)
+    if isatty is not None and isatty():
+        return click.progressbar(length=length, label=label, file=stream, **bar_options)
+    return _LogLines(length, label, stream, bar_options.get("item_show_func"))
+
+
+__all__ = ["progress"]
