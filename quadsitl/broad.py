@@ -115,13 +115,16 @@ def errors_rad(q_est, q_ref) -> dict:
 
 
 def rmse_deg(q_est, q_ref, movement) -> dict:
-    """BROAD's three RMSEs (deg) over the samples where ``movement`` is true, NaN ignored."""
+    """BROAD's three RMSEs (deg) over the samples where ``movement`` is true, NaN ignored; NaN
+    when no such sample has a reference (e.g. an excerpt that ends before the motion phase)."""
     m = np.asarray(movement, dtype=bool)
     e = errors_rad(q_est, q_ref)
     out = {}
     for k, key in (("total", "total_rmse_deg"), ("heading", "heading_rmse_deg"),
                    ("inclination", "inclination_rmse_deg")):
-        out[key] = float(np.degrees(np.sqrt(np.nanmean(np.square(e[k][m])))))
+        x = e[k][m]
+        x = x[np.isfinite(x)]
+        out[key] = float(np.degrees(np.sqrt(np.mean(np.square(x))))) if x.size else math.nan
     return out
 
 
@@ -179,14 +182,17 @@ def run_filter(trial: Trial, name: str, params=None, dip_rad: float | None = Non
     return to_enu_sensor(q)
 
 
-def evaluate_trial(path, filters=FILTERS, n_samples: int | None = None) -> dict:
-    """{filter: {total/heading/inclination_rmse_deg}} for one trial file."""
+def evaluate_trial(path, filters=FILTERS, n_samples: int | None = None, params: dict | None = None) -> dict:
+    """{filter: {total/heading/inclination_rmse_deg}} for one trial file.  ``params``: filter
+    name -> params dataclass for the filters given one (:func:`broad_params` for the others)."""
     tr = load_trial(path)
     if n_samples is not None:
         tr = tr.excerpt(int(n_samples))
     dip = dip_from_rest(tr)
+    params = params or {}
     return {"trial": tr.name, "dip_deg": math.degrees(dip),
-            "rmse": {n: rmse_deg(run_filter(tr, n, dip_rad=dip), tr.q_ref, tr.movement) for n in filters}}
+            "rmse": {n: rmse_deg(run_filter(tr, n, params.get(n), dip_rad=dip), tr.q_ref, tr.movement)
+                     for n in filters}}
 
 
 def published(directory) -> dict:
@@ -205,12 +211,14 @@ def published(directory) -> dict:
 def summarize(results: list, directory) -> dict:
     """Per trial and mean over the trials run, ours beside BROAD's published figures for the same
     trials (and their 39-trial mean)."""
-    names = [r["trial"] for r in results]
     pub = published(directory)
-    ours = {n: {k: float(np.mean([r["rmse"][n][k] for r in results])) for k in METRICS}
-            for n in results[0]["rmse"]} if results else {}
+    # trials with no scored sample (an excerpt before the motion phase) are left out of the means
+    scored = [r for r in results if all(math.isfinite(v["total_rmse_deg"]) for v in r["rmse"].values())]
+    names = [r["trial"] for r in scored]
+    ours = {n: {k: float(np.mean([r["rmse"][n][k] for r in scored])) for k in METRICS}
+            for n in scored[0]["rmse"]} if scored else {}
     pub_mean = {alg: {k: float(np.mean([d["trials"][t][k] for t in names if t in d["trials"]])) for k in METRICS}
-                for alg, d in pub.items()}
+                for alg, d in pub.items() if any(t in d["trials"] for t in names)}
     best = min(ours, key=lambda n: ours[n]["total_rmse_deg"]) if ours else None
     target = None
     if best is not None and "madgwick" in pub_mean:
@@ -222,4 +230,5 @@ def summarize(results: list, directory) -> dict:
                        for r in results},
             "mean": ours, "broad_published_mean_same_trials": pub_mean,
             "broad_published_mean_39_trials": {a: pub[a]["all_39_trials"] for a in pub},
-            "n_trials": len(results), "target": target}
+            "n_trials": len(scored), "unscored_trials": [r["trial"] for r in results if r not in scored],
+            "target": target}

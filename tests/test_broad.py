@@ -164,3 +164,72 @@ def test_trial_excerpt_runs_with_finite_errors(name):
     # a wrong frame mapping gives errors of ~90-180 deg; BROAD's own tuned filters give 1-3 deg
     # on this trial, so a working mapping must stay well under 20 deg
     assert e["total_rmse_deg"] < 20.0, (name, e)
+
+
+def test_rmse_is_nan_without_a_scored_sample_and_such_trials_leave_the_means(tmp_path):
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (4, 1))
+    # no sample in the motion phase: NaN (not a warning and a silent NaN mean)
+    assert all(math.isnan(v) for v in broad.rmse_deg(q, q, np.zeros(4, bool)).values())
+    # motion samples whose reference is NaN (cameras lost the markers) count as none
+    ref = q.copy()
+    ref[:2] = np.nan
+    assert all(math.isnan(v) for v in broad.rmse_deg(q, ref, np.array([1, 1, 0, 0], bool)).values())
+    nan = _m(math.nan, math.nan, math.nan)
+    results = [{"trial": "A", "dip_deg": 67.0, "rmse": {"dcm": _m(3.0, 2.0, 1.0)}},
+               {"trial": "B", "dip_deg": 68.0, "rmse": {"dcm": nan}}]
+    _results_file(tmp_path, "madgwick", {"beta": 0.12}, {"A": _m(2.0, 1.0, 1.0), "B": _m(8.0, 3.0, 2.0)},
+                  _m(5.0, 4.0, 3.0))
+    s = broad.summarize(results, tmp_path)
+    # the means (ours and BROAD's) are over the scored trial A only; B is listed as unscored
+    assert s["n_trials"] == 1 and s["unscored_trials"] == ["B"]
+    assert s["mean"]["dcm"] == pytest.approx(_m(3.0, 2.0, 1.0))
+    assert s["broad_published_mean_same_trials"]["madgwick"] == pytest.approx(_m(2.0, 1.0, 1.0))
+    # nothing scored: no means, no target
+    s = broad.summarize(results[1:], tmp_path)
+    assert s["mean"] == {} and s["target"] is None and s["n_trials"] == 0
+
+
+@NEEDS_EXCERPT
+def test_evaluate_trial_runs_the_parameters_it_is_given():
+    import dataclasses
+
+    path = DATA / f"{EXCERPT_TRIAL}.mat"
+    base = broad.broad_params("madgwick")
+    same = broad.evaluate_trial(path, filters=("madgwick",), n_samples=12000, params={"madgwick": base})
+    default = broad.evaluate_trial(path, filters=("madgwick",), n_samples=12000)
+    assert same == default  # the given set is the one run: equal to the default run, bit for bit
+    other = broad.evaluate_trial(path, filters=("madgwick",), n_samples=12000,
+                                 params={"madgwick": dataclasses.replace(base, beta=0.5)})
+    assert other["rmse"]["madgwick"] != default["rmse"]["madgwick"]
+
+
+@NEEDS_EXCERPT
+def test_broad_cli_reads_a_params_file_and_refuses_an_excerpt_without_motion(tmp_path):
+    import shutil
+
+    from click.testing import CliRunner
+
+    from quadsitl.cli import main
+
+    d = tmp_path / "broad"
+    d.mkdir()
+    shutil.copy(DATA / f"{EXCERPT_TRIAL}.mat", d)
+    f = tmp_path / "best_madgwick.json"
+    f.write_text(json.dumps({"filter": "madgwick", "params": {"beta": 0.5, "zeta": 0.0}}))
+    r = CliRunner().invoke(main, ["broad", str(d), "--samples", "12000", "--workers", "1", "--params", str(f),
+                                  "--json"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout if hasattr(r, "stdout") else r.output)
+    assert s["params_files"] == {"madgwick": str(f)}
+    assert s["target"] is None and s["samples"] == 12000  # an excerpt is not compared with whole trials
+    expected = broad.evaluate_trial(d / f"{EXCERPT_TRIAL}.mat", filters=("madgwick",), n_samples=12000,
+                                    params={"madgwick": broad.broad_params("madgwick").__class__(beta=0.5, zeta=0.0)})
+    assert s["mean"]["madgwick"] == pytest.approx(expected["rmse"]["madgwick"], rel=1e-12)
+    # the first 3000 samples are all rest: nothing to score, a clear error and exit 1
+    r = CliRunner().invoke(main, ["broad", str(d), "--samples", "3000", "--workers", "1"])
+    assert r.exit_code == 1 and "no trial has a scored sample" in r.output
+    # a params file for an unknown filter: exit 2 with the file named
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"filter": "mahony", "params": {}}))
+    r = CliRunner().invoke(main, ["broad", str(d), "--params", str(bad)])
+    assert r.exit_code == 2 and "bad.json" in r.output
