@@ -216,9 +216,11 @@ def test_broad_cli_reads_a_params_file_and_refuses_an_excerpt_without_motion(tmp
     shutil.copy(DATA / f"{EXCERPT_TRIAL}.mat", d)
     f = tmp_path / "best_madgwick.json"
     f.write_text(json.dumps({"filter": "madgwick", "params": {"beta": 0.5, "zeta": 0.0}}))
+    out = tmp_path / "fig"
     r = CliRunner().invoke(main, ["broad", str(d), "--samples", "12000", "--workers", "1", "--params", str(f),
-                                  "--json"])
+                                  "--json", "--out", str(out)])
     assert r.exit_code == 0, r.output
+    assert (out / "broad_rmse.png").stat().st_size > 10_000  # the figure, when matplotlib is there
     s = json.loads(r.stdout if hasattr(r, "stdout") else r.output)
     assert s["params_files"] == {"madgwick": str(f)}
     assert s["target"] is None and s["samples"] == 12000  # an excerpt is not compared with whole trials
@@ -226,10 +228,10 @@ def test_broad_cli_reads_a_params_file_and_refuses_an_excerpt_without_motion(tmp
                                     params={"madgwick": broad.broad_params("madgwick").__class__(beta=0.5, zeta=0.0)})
     assert s["mean"]["madgwick"] == pytest.approx(expected["rmse"]["madgwick"], rel=1e-12)
     # the first 3000 samples are all rest: nothing to score, a clear error and exit 1
-    r = CliRunner().invoke(main, ["broad", str(d), "--samples", "3000", "--workers", "1"])
+    r = CliRunner().invoke(main, ["broad", str(d), "--samples", "3000", "--workers", "1", "--no-plots"])
     assert r.exit_code == 1 and "no trial has a scored sample" in r.output
     # a params file for an unknown filter: exit 2 with the file named
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"filter": "mahony", "params": {}}))
-    r = CliRunner().invoke(main, ["broad", str(d), "--params", str(bad)])
+    r = CliRunner().invoke(main, ["broad", str(d), "--params", str(bad), "--no-plots"])
     assert r.exit_code == 2 and "bad.json" in r.output

@@ -17,8 +17,11 @@ import click
               help="A filter's parameters from a `quadsitl tune` or scripts/tune_broad.py result file "
                    "(params/broad/best_<filter>.json: BROAD's protocol, one set tuned for all trials); "
                    "repeat for several filters. Default: each filter's defaults (Madgwick with zeta 0).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="broad", show_default=True,
+              help="Directory for the figure broad_rmse.png (total RMSE per trial, ours beside BROAD's).")
+@click.option("--no-plots", is_flag=True, help="Skip the figure.")
 @click.option("--json", "as_json", is_flag=True, help="Print the results as JSON.")
-def command(directory, samples, workers, params_files, as_json):
+def command(directory, samples, workers, params_files, out_dir, no_plots, as_json):
     """Run dcm, madgwick, suh and ferrarese on every BROAD trial in DIRECTORY (default
     ../shared/data/broad next to the repository, or /work/shared/data/broad) and print total /
     heading / inclination RMSE (deg) per trial and the mean, beside BROAD's published figures."""
@@ -56,6 +59,12 @@ def command(directory, samples, workers, params_files, as_json):
     s["samples"] = samples
     if samples is not None:  # BROAD's published figures are whole trials: no like-for-like target
         s["target"] = None
+    if s["mean"] and not no_plots:
+        try:
+            path = plot_rmse(s, out_dir)
+            click.echo(f"figure: {path}", err=True)
+        except ImportError:
+            click.echo("quadsitl broad: matplotlib is missing, no figure (pip install 'quadsitl[plot]')", err=True)
     if as_json:
         click.echo(json.dumps(s, indent=2, sort_keys=True))
         return
@@ -92,3 +101,55 @@ def command(directory, samples, workers, params_files, as_json):
         click.echo(f"Target (best filter beats BROAD's Madgwick mean total on these {s['n_trials']} trials): "
                    + ("MET" if t["met"] else "MISSED")
                    + f" - {t['best_filter']} {t['ours_total_deg']:.3f} deg vs Madgwick {t['broad_madgwick_total_deg']:.3f} deg")
+
+
+def plot_rmse(s: dict, out_dir) -> str:
+    """Grouped bars: total RMSE per trial (log scale) of our filters and BROAD's published
+    Madgwick / Mahony, the means last.  Returns the path written."""
+    import os
+    import textwrap
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from quadsitl import broad
+
+    trials = [t for t in s["trials"] if t not in s.get("unscored_trials", [])]
+    cols = [c for c in broad.FILTERS if c in s["mean"]] + [f"broad_{a}" for a in ("madgwick", "mahony")
+                                                         if a in s["broad_published_mean_same_trials"]]
+
+    def value(t, c):
+        row = s["trials"][t].get(c)
+        return row["total_rmse_deg"] if row else np.nan
+
+    rows = [[value(t, c) for c in cols] for t in trials]
+    rows.append([s["mean"][c]["total_rmse_deg"] if c in s["mean"]
+                 else s["broad_published_mean_same_trials"][c[6:]]["total_rmse_deg"] for c in cols])
+    labels = [textwrap.fill(t.replace("_", " "), 22) for t in trials] + ["MEAN"]
+    v = np.array(rows)
+    x = np.arange(len(labels))
+    w = 0.8 / len(cols)
+    fig, ax = plt.subplots(figsize=(12, 5.5))
+    for j, c in enumerate(cols):
+        lab = ("BROAD's " + c[6:] + " (published)") if c.startswith("broad_") else c
+        ax.bar(x + (j - (len(cols) - 1) / 2) * w, v[:, j], w, label=lab,
+               hatch="//" if c.startswith("broad_") else None, alpha=0.9)
+    ax.set_yscale("log")
+    ax.set_ylabel("total RMSE, deg (BROAD's metric, motion phase)")
+    ax.set_xticks(x, labels, rotation=40, ha="right", fontsize=7)
+    src = s.get("params_files") or {}
+    ax.set_title("BROAD: our filters beside BROAD's published one-set-for-all-trials results"
+                 + (f"\nparameters: {', '.join(f'{n} from {os.path.basename(f)}' for n, f in src.items())}" if src
+                    else "\nparameters: each filter's defaults (Madgwick zeta 0)")
+                 + (f", first {s['samples']} samples" if s.get("samples") else ""), fontsize=10)
+    ax.grid(axis="y", which="both", alpha=0.3)
+    ax.legend(fontsize=8, ncol=3)
+    fig.tight_layout()
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, "broad_rmse.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
