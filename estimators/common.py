@@ -65,6 +65,79 @@ def mag_floor(mn: float, ref_norm: float, age_s: float) -> tuple:
     return mn < MAG_MIN_RATIO * ref, ref
 
 
+STATIC_RATE_RAD_S = 0.05
+"""rad/s (2.9 deg/s): the bias-corrected gyro norm below which a sample is "not rotating" for the
+static re-convergence policy (:class:`StaticMonitor`): 9x the thesis IMU's per-sample noise norm
+(sqrt(3) x 3.2e-3), 18x BROAD's; a hovering multirotor's attitude loop moves more than this."""
+
+STATIC_ACCEL_TOL_MPS2 = 0.5
+"""m/s^2: a sample is "not accelerating" when its specific-force norm is within this of g (8x
+the thesis IMU's per-axis noise; a lift-off or a landing exceeds it)."""
+
+STATIC_WINDOW_S = 1.0
+"""s of consecutive static samples before the tilt is checked (in the thesis flights only the
+hover before the mission qualifies, and the check passes: tested bit for bit)."""
+
+STATIC_TILT_TOL_RAD = math.radians(5.0)
+"""rad: at rest the mean specific force is gravity to the accelerometer's bias (0.3 deg for the
+thesis's bias x10); an estimate whose down is further than this from it has been knocked off (a
+gyro glitch, a saturated spin, a scale-factor error in a fast rotation) and, if the filter's
+covariance says otherwise, it is inconsistent."""
+
+
+class StaticMonitor:
+    """The static re-convergence policy of the Kalman filters (docs/attitude_filters.md, "Common
+    policies"). A Kalman filter whose covariance has become much smaller than its error (after a
+    disturbance its model does not hold) corrects that error only as fast as its covariance
+    allows, and Suh's adaptive scheme reads the lasting residual as external acceleration and
+    shuts the accelerometer out for good (measured: a 0.1 s, 200 deg/s gyro glitch at rest left
+    Suh 20 deg off 20 s later). At rest the accelerometer is a gravity reference whatever the
+    covariance says, so once a static episode (every sample: bias-corrected gyro norm below
+    STATIC_RATE_RAD_S, specific-force norm within STATIC_ACCEL_TOL_MPS2 of g) has lasted
+    STATIC_WINDOW_S, :meth:`step` returns KNOCKED once if the estimate's down and the episode's
+    mean specific force disagree by more than STATIC_TILT_TOL_RAD (the filter then restores its
+    start covariance for attitude and gyro bias, state kept, and re-converges) or PASSED, then RECOVERING
+    for the rest of that episode (no external acceleration: Suh stays in its mode 1, or its own
+    residual would shut the accelerometer out again), MOVING otherwise (an episode that passed
+    the check, a hover included, changes nothing)."""
+
+    MOVING, RECOVERING, KNOCKED, PASSED = 0, 1, 2, 3  # PASSED: checked on this sample, in agreement
+
+    __slots__ = ("t", "sx", "sy", "sz", "checked", "knocked")
+
+    def __init__(self):
+        self.t = 0.0
+        self.sx = self.sy = self.sz = 0.0
+        self.checked = False
+        self.knocked = False
+
+    def step(self, rate, accel, dt: float, q_nb) -> int:
+        r2 = rate[0] * rate[0] + rate[1] * rate[1] + rate[2] * rate[2]
+        an = math.sqrt(accel[0] * accel[0] + accel[1] * accel[1] + accel[2] * accel[2])
+        if r2 >= STATIC_RATE_RAD_S * STATIC_RATE_RAD_S or abs(an - GRAVITY) >= STATIC_ACCEL_TOL_MPS2:
+            if self.t:
+                self.t = 0.0
+                self.sx = self.sy = self.sz = 0.0
+                self.checked = self.knocked = False
+            return 0
+        self.t += dt
+        self.sx -= accel[0]
+        self.sy -= accel[1]
+        self.sz -= accel[2]
+        if self.t < STATIC_WINDOW_S:
+            return 0
+        if self.checked:
+            return 1 if self.knocked else 0
+        w, x, y, z = q_nb[0], q_nb[1], q_nb[2], q_nb[3]
+        # the estimate's down in body axes: the third row of R_nb
+        dx, dy, dz = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+        cx, cy, cz = dy * self.sz - dz * self.sy, dz * self.sx - dx * self.sz, dx * self.sy - dy * self.sx
+        ang = math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), dx * self.sx + dy * self.sy + dz * self.sz)
+        self.checked = True  # once per episode: a filter just restored has its own covariance to converge
+        self.knocked = ang > STATIC_TILT_TOL_RAD
+        return 2 if self.knocked else 3
+
+
 def runs_mag_floor(mn: np.ndarray, ref_norm: np.ndarray, age_s: np.ndarray, have: np.ndarray) -> tuple:
     """:func:`mag_floor` over runs (``have``: a present, finite, non-zero reading): returns
     ``(skip, ref_norm, age_s)`` updated (age 0 where a reading arrived)."""

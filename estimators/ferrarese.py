@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt  # noqa: F401
-from estimators.common import AveragedGpsGravity, mag_floor, quat_to_rows
+from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, quat_to_rows
 from quadsitl.frames import GRAVITY, IDENTITY_Q, mag_field_ned
 
 Q = slice(0, 4)
@@ -112,6 +112,11 @@ class FerrareseParams:
     triad_min_sin: float = 0.05
     """Smallest sine of the gravity-field angle for a TRIAD solution (below: accelerometer-only
     update, counted as ``'triad_degenerate'``)."""
+    static_reconverge: bool = True
+    """The static re-convergence policy (estimators.common.StaticMonitor): after 1 s at rest
+    with the estimate's down more than 5 deg from the accelerometer's, restore the start
+    covariance (state kept). In the thesis flights it checks in the hover
+    before the mission and changes nothing (docs/attitude_filters.md, "Common policies")."""
 
     @classmethod
     def thesis(cls, **overrides) -> "FerrareseParams":
@@ -138,7 +143,7 @@ class FerrareseParams:
             raise ValueError(f"mag_inclination_rad must be in (-pi/2, pi/2) rad, got {self.mag_inclination_rad!r}")
         if not (isinstance(self.gps_timeout_s, (int, float)) and 0.0 < self.gps_timeout_s <= 60.0):
             raise ValueError(f"gps_timeout_s must be in (0, 60] s, got {self.gps_timeout_s!r}")
-        for name in ("accel_only_update", "use_gps_accel", "gps_accel_average"):
+        for name in ("accel_only_update", "use_gps_accel", "gps_accel_average", "static_reconverge"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
 
@@ -357,7 +362,10 @@ class FerrareseFilter:
             "triad_degenerate": 0,
             "accel_only": 0,
             "covariance_reset": 0,
+            "static_checks": 0,
+            "static_reconverge": 0,
         }
+        self._static = StaticMonitor()
         if q0 is None:
             self._q = tuple(IDENTITY_Q.tolist())
             self._aligned = False
@@ -461,6 +469,13 @@ class FerrareseFilter:
             gps.reset()
         M = self._predict_cov(rate, dt)  # M = Phi P Phi' + Q_k, F evaluated at x_hat_{k-1}
         qp = propagate(self._q, rate, dt)
+        if p.static_reconverge:
+            st = self._static.step(rate, a, dt, qp)
+            if st >= StaticMonitor.KNOCKED:
+                self.counters["static_checks"] += 1
+                if st == StaticMonitor.KNOCKED:
+                    M = self._P0.copy()  # knocked off at rest: back to the start covariance, state kept
+                    self.counters["static_reconverge"] += 1
 
         # -- measurement --------------------------------------------------------------------
         z = None

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, finite_sample  # noqa: F401
-from estimators.common import AveragedGpsGravity, mag_floor, yaw_turned
+from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, yaw_turned
 from estimators.triad import DegenerateObservation, triad_dcm
 from quadsitl.frames import G_N, GRAVITY, IDENTITY_Q, dcm_to_quat, mag_field_ned
 
@@ -112,6 +112,13 @@ class SuhParams:
     Suh's S.21 leaves the biases out (``False``, the thesis presets); then the vertical gyro
     bias is learnt only through the accelerometer while tilted, which external acceleration
     corrupts."""
+    static_reconverge: bool = True
+    """The static re-convergence policy (estimators.common.StaticMonitor): after 1 s at rest
+    with the estimate's down more than 5 deg from the accelerometer's, restore the start
+    covariance of attitude and gyro bias and clear the external-acceleration history, so that
+    a knocked-off estimate is not locked out by its own residual. In the thesis flights it
+    checks in the hover before the mission and changes nothing (docs/attitude_filters.md,
+    "Common policies")."""
     init_att_std_rad: float = 0.1
     """Initial attitude standard deviation per axis, rad (P0 of q_err is (std/2)^2)."""
     init_gyro_bias_std: float = 0.01
@@ -143,7 +150,7 @@ class SuhParams:
             raise ValueError(f"mag_inclination_rad must be in (-pi/2, pi/2) rad, got {self.mag_inclination_rad!r}")
         if not (isinstance(self.gps_timeout_s, (int, float)) and 0.0 < self.gps_timeout_s <= 60.0):
             raise ValueError(f"gps_timeout_s must be in (0, 60] s, got {self.gps_timeout_s!r}")
-        for name in ("adaptive_ext_acc", "use_gps_accel", "mag_bias_update", "gps_accel_average"):
+        for name in ("adaptive_ext_acc", "use_gps_accel", "mag_bias_update", "gps_accel_average", "static_reconverge"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         _positive("gps_accel_noise_var", self.gps_accel_noise_var, "(m/s^2)^2")
@@ -402,7 +409,11 @@ class SuhFilter:
             "unaligned": 0,
             "ext_acc": 0,
             "covariance_reset": 0,
+            "static_checks": 0,
+            "static_reconverge": 0,
         }
+        self._static = StaticMonitor()
+        self._at_rest = False
         if q0 is None:
             self._q = IDENTITY_Q.copy()
             self._aligned = False
@@ -490,6 +501,14 @@ class SuhFilter:
         self._q, self._P = predict(
             self._q, self._P, omega, dt, self._q_att, p.gyro_bias_walk_var, p.accel_bias_walk_var
         )
+        self._at_rest = False
+        if p.static_reconverge:
+            st = self._static.step(omega, a, dt, self._q)
+            self._at_rest = st == StaticMonitor.RECOVERING or st == StaticMonitor.KNOCKED
+            if st >= StaticMonitor.KNOCKED:
+                self.counters["static_checks"] += 1
+                if st == StaticMonitor.KNOCKED:
+                    self._reconverge()
 
         gps = self._gps
         if p.use_gps_accel and p.gps_accel_average and gps.active(r, dt):
@@ -528,6 +547,23 @@ class SuhFilter:
                 self._q = IDENTITY_Q.copy()
         return self._q.copy()
 
+    def _reconverge(self) -> None:
+        """The static policy fired: attitude and gyro bias back to their start covariance
+        (uncorrelated with the rest; the accelerometer-bias block and the state are kept) and
+        the external-acceleration history cleared."""
+        P = self._P.copy()
+        keep = P[BA, BA].copy()
+        P[:, :] = 0.0
+        P[ATT, ATT] = self._P0[ATT, ATT]
+        P[BG, BG] = self._P0[BG, BG]
+        P[BA, BA] = keep
+        self._P = P
+        self._res[:] = 0.0
+        self._n_res = 0
+        self._excess = [-math.inf] * (self.params.ext_acc_hold + 1)
+        self._Qa = np.zeros((3, 3))
+        self.counters["static_reconverge"] += 1
+
     def _fuse_accel(self, y_a: np.ndarray, ref_n: np.ndarray, use_ref: bool = False) -> None:
         p = self.params
         P = self._P
@@ -536,7 +572,7 @@ class SuhFilter:
         PHt = P @ H.T
         Ra = self._Ra + p.gps_accel_noise_var * _I3 if use_ref else self._Ra
         hph_r = H @ PHt + Ra
-        if p.adaptive_ext_acc:
+        if p.adaptive_ext_acc and not self._at_rest:  # at rest (StaticMonitor) there is none to adapt to
             self._res[self._n_res % p.ext_acc_window] = z
             self._n_res += 1
             qa, excess = external_accel_cov(self._res[: min(self._n_res, p.ext_acc_window)], hph_r)
@@ -550,6 +586,8 @@ class SuhFilter:
             R = Ra + self._Qa
             S = hph_r + self._Qa
         else:
+            if p.adaptive_ext_acc:
+                self._Qa = np.zeros((3, 3))
             R = Ra
             S = hph_r
         K = PHt @ np.linalg.inv(S)  # S.19a

@@ -1,0 +1,108 @@
+"""The static re-convergence policy of the Kalman attitude filters (estimators.common.StaticMonitor;
+docs/attitude_filters.md, "Common policies"): a Kalman filter knocked off while its covariance
+says it is right re-converges once it is at rest, and the policy changes nothing when the
+estimate agrees with the accelerometer (the thesis flights bit for bit)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimators.common import STATIC_TILT_TOL_RAD, STATIC_WINDOW_S
+from estimators.ferrarese import FerrareseFilter, FerrareseParams
+from estimators.suh import SuhFilter, SuhParams
+from quadsitl.frames import GRAVITY, mag_field_ned
+
+from helpers_attitude import heading_error, tilt_error
+
+DT = 0.004
+FILTERS = {"suh": (SuhFilter, SuhParams), "ferrarese": (FerrareseFilter, FerrareseParams)}
+GLITCH_T0_S, GLITCH_S, GLITCH_RATE = 10.0, 0.1, math.radians(200.0)  # 20 deg of roll that never happened
+
+
+def _static_run(name: str, on: bool, glitch: bool, duration_s: float = 40.0):
+    """A level vehicle at rest, magnetic north, the thesis IMU's noise (gyro 3.2e-3 rad/s, accel
+    0.063 m/s^2 per sample), an 8 Hz compass; with ``glitch`` the gyro reads 200 deg/s about x
+    for 0.1 s at 10 s (a spike, a saturation: the filter turns 20 deg that the vehicle did not)."""
+    fcls, pcls = FILTERS[name]
+    p = pcls(static_reconverge=on, mag_declination_rad=0.0)
+    f = fcls(p)
+    rng = np.random.default_rng(20261212)
+    m_n = mag_field_ned(1.0, p.mag_inclination_rad, 0.0)
+    n = int(round(duration_s / DT))
+    q = np.empty((n, 4))
+    for k in range(n):
+        g = rng.normal(0.0, math.sqrt(1e-5), 3)
+        if glitch and GLITCH_T0_S <= k * DT < GLITCH_T0_S + GLITCH_S:
+            g[0] += GLITCH_RATE
+        a = np.array([0.0, 0.0, -GRAVITY]) + rng.normal(0.0, math.sqrt(0.004), 3)
+        m = m_n + rng.normal(0.0, 1e-3, 3) if k % 31 == 0 else None
+        f.update(g, a, m, DT)
+        q[k] = f.q_nb
+    return q, f.counters
+
+
+def _errors_deg(q, t0_s, t1_s):
+    k = slice(int(t0_s / DT), int(t1_s / DT))
+    truth = np.tile([1.0, 0.0, 0.0, 0.0], (q[k].shape[0], 1))
+    return np.degrees(tilt_error(q[k], truth)), np.degrees(np.abs(heading_error(q[k], truth)))
+
+
+@pytest.mark.parametrize("name", FILTERS)
+def test_a_filter_knocked_off_at_rest_reconverges(name):
+    q_off, c_off = _static_run(name, on=False, glitch=True)
+    q_on, c_on = _static_run(name, on=True, glitch=True)
+    # the glitch tilts both runs by ~20 deg, far beyond the policy's 5 deg trigger
+    tilt0, _ = _errors_deg(q_on, GLITCH_T0_S + GLITCH_S, GLITCH_T0_S + GLITCH_S + 0.02)
+    assert tilt0.min() > 15.0
+    # without the policy the estimate is still > 5 deg off 20-30 s later: Suh's adaptive scheme
+    # reads its own tilt residual as external acceleration, Ferrarese's bias absorbed the glitch
+    tilt_off, _ = _errors_deg(q_off, 30.0, 40.0)
+    assert tilt_off.max() > math.degrees(STATIC_TILT_TOL_RAD)
+    assert c_off["static_reconverge"] == 0 and c_off["static_checks"] == 0
+    # with it: one check per static episode (before and after the glitch), the second fires,
+    # and from 20 s after the glitch the tilt is within 0.5 deg (the accelerometer's per-sample
+    # noise angle is 0.063 / 9.81 = 0.37 deg; a re-converged filter averages it down) and the
+    # heading within 2 deg (the compass's 1e-3 noise on a 0.49 horizontal field is 0.1 deg)
+    assert c_on["static_checks"] == 2 and c_on["static_reconverge"] == 1
+    tilt_on, head_on = _errors_deg(q_on, 30.0, 40.0)
+    assert tilt_on.max() < 0.5, tilt_on.max()
+    assert head_on.max() < 2.0, head_on.max()
+
+
+@pytest.mark.parametrize("name", FILTERS)
+def test_the_policy_changes_nothing_when_the_estimate_agrees(name):
+    q_on, c_on = _static_run(name, on=True, glitch=False, duration_s=12.0)
+    q_off, _ = _static_run(name, on=False, glitch=False, duration_s=12.0)
+    # one episode from the start: checked once after STATIC_WINDOW_S, in agreement
+    assert STATIC_WINDOW_S < 12.0
+    assert c_on["static_checks"] == 1 and c_on["static_reconverge"] == 0
+    assert np.array_equal(q_on, q_off)
+
+
+def test_the_thesis_flight_is_unchanged_bit_for_bit():
+    from quadsitl import evaluation as ev
+    from quadsitl.estimation import CoreConfig
+    from sitl.scenario import load_scenario
+
+    # 15 s: the climb, the hover before the mission (8-12.4 s: static by the policy's test) and
+    # the mission's first seconds
+    rec = ev.record_flight(load_scenario("thesis-bias10").replace(duration_s=15.0))
+    runs, checks = {}, {}
+    for on in (True, False):
+        cfg = CoreConfig(attitude=("suh", "ferrarese"), params={"suh": SuhParams(static_reconverge=on),
+                                                               "ferrarese": FerrareseParams(static_reconverge=on)})
+        seen = {}
+
+        def tap(i, core, seen=seen):
+            for n in ("suh", "ferrarese"):
+                seen[n] = dict(core.filters[n].counters)
+
+        runs[on] = ev.replay(rec, cfg, on_frame=tap)
+        checks[on] = seen
+    for n in ("suh", "ferrarese"):
+        assert checks[True][n]["static_checks"] >= 1  # the hover was checked ...
+        assert checks[True][n]["static_reconverge"] == 0  # ... and passed
+        assert np.array_equal(runs[True].q_est[n], runs[False].q_est[n])
