@@ -235,3 +235,32 @@ def test_broad_cli_reads_a_params_file_and_refuses_an_excerpt_without_motion(tmp
     bad.write_text(json.dumps({"filter": "mahony", "params": {}}))
     r = CliRunner().invoke(main, ["broad", str(d), "--params", str(bad), "--no-plots"])
     assert r.exit_code == 2 and "bad.json" in r.output
+
+
+@NEEDS_EXCERPT
+def test_tune_broad_writes_a_file_that_broad_reproduces(tmp_path):
+    """scripts/tune_broad.py (BROAD's protocol: one set for all trials) on one trial, a budget of
+    3: its file loads as a params file, its cost is no worse than the defaults', and `quadsitl
+    broad --params` on the same trial gives that cost to the last bit."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from quadsitl.tune import load_params_file
+
+    d = tmp_path / "broad"
+    d.mkdir()
+    shutil.copy(DATA / f"{EXCERPT_TRIAL}.mat", d)
+    script = Path(__file__).resolve().parents[1] / "scripts" / "tune_broad.py"
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, str(script), str(d), "--filters", "madgwick", "--budget", "3",
+                        "--workers", "1", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((out / "best_madgwick.json").read_text())
+    # the budget counts the search's calls; a repeated point (the start simplex holds the start) is not re-run
+    assert 1 < doc["evaluations"] <= 3 and doc["cost"] <= doc["cost_before"]
+    assert doc["params"]["zeta"] == 0.0  # BROAD's base for Madgwick
+    name, params = load_params_file(out / "best_madgwick.json")
+    again = broad.evaluate_trial(d / f"{EXCERPT_TRIAL}.mat", filters=(name,), params={name: params})
+    assert again["rmse"]["madgwick"]["total_rmse_deg"] == doc["cost"]
