@@ -16,7 +16,7 @@ evaluation = one filter over all trials; Suh ~55 s with 2 workers on a 2-core ma
 Ferrarese ~12 s, DCM ~7 s, Madgwick ~4 s).
 
 Usage: python scripts/tune_broad.py [--filters madgwick,dcm,ferrarese,suh] [--budget 30]
-       [--workers 2] [--folds 1|2] [--out params/broad] [DIRECTORY]
+       [--workers 2] [--folds 1|2] [--cv-only] [--out params/broad] [DIRECTORY]
 """
 
 from __future__ import annotations
@@ -135,6 +135,20 @@ def search(ev: Evaluator, name: str, budget: int) -> dict:
     return {"cost_before": cost0, "best": best}
 
 
+def _two_fold(pool, name, paths, budget) -> list:
+    """Tune on every other trial (sorted by name), score on the rest, both ways round."""
+    folds = []
+    for k in (0, 1):
+        train, test = paths[k::2], paths[1 - k::2]
+        rk = search(Evaluator(pool, name, train), name, budget)
+        test_ev = Evaluator(pool, name, test)
+        folds.append({"train": [os.path.basename(p) for p in train], "test": [os.path.basename(p) for p in test],
+                      "train_cost_defaults": rk["cost_before"], "train_cost_tuned": rk["best"]["cost"],
+                      "test_cost_defaults": test_ev(_defaults(name)),
+                      "test_cost_tuned": test_ev(rk["best"]["params"]), "params": rk["best"]["params"]})
+    return folds
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("directory", nargs="?", default=None)
@@ -143,6 +157,8 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--folds", type=int, choices=(1, 2), default=1,
                     help="2: also tune on every other trial and score on the rest (3x the time)")
+    ap.add_argument("--cv-only", action="store_true",
+                    help="only the two-fold check, written to cv_<filter>.json (best_<filter>.json untouched)")
     ap.add_argument("--out", default="params/broad")
     a = ap.parse_args(argv)
     from quadsitl import broad
@@ -162,6 +178,17 @@ def main(argv=None):
     with ProcessPoolExecutor(max_workers=a.workers, initializer=_init, initargs=(paths,)) as pool:
         for name in names:
             t0 = time.perf_counter()
+            if a.cv_only:
+                folds = _two_fold(pool, name, paths, a.budget)
+                path = os.path.join(a.out, f"cv_{name}.json")
+                with open(path, "w", encoding="utf-8") as fh:
+                    json.dump({"filter": name, "two_fold": folds, "budget": a.budget, "machine": machine,
+                               "elapsed_s": round(time.perf_counter() - t0, 1)}, fh, indent=1)
+                    fh.write("\n")
+                print(f"{name}: two-fold " + "; ".join(
+                    f"test {f['test_cost_defaults']:.3f} -> {f['test_cost_tuned']:.3f}" for f in folds) + f", {path}",
+                      flush=True)
+                continue
             ev = Evaluator(pool, name, paths)
             res = search(ev, name, a.budget)
             out = {
@@ -180,19 +207,7 @@ def main(argv=None):
                 "usage": "quadsitl broad --params <this file>; quadsitl.tune.load_params_file(path)",
             }
             if a.folds == 2:
-                folds = []
-                for k in (0, 1):
-                    train = paths[k::2]
-                    test = paths[1 - k::2]
-                    evk = Evaluator(pool, name, train)
-                    rk = search(evk, name, a.budget)
-                    test_ev = Evaluator(pool, name, test)
-                    folds.append({"train": [os.path.basename(p) for p in train],
-                                  "train_cost": rk["best"]["cost"],
-                                  "test_cost_tuned": test_ev(rk["best"]["params"]),
-                                  "test_cost_defaults": test_ev(_defaults(name)),
-                                  "params": rk["best"]["params"]})
-                out["two_fold"] = folds
+                out["two_fold"] = _two_fold(pool, name, paths, a.budget)
             path = os.path.join(a.out, f"best_{name}.json")
             with open(path, "w", encoding="utf-8") as fh:
                 json.dump(out, fh, indent=1)
