@@ -68,21 +68,27 @@ def mag_floor(mn: float, ref_norm: float, age_s: float) -> tuple:
 STATIC_RATE_RAD_S = 0.05
 """rad/s (2.9 deg/s): the bias-corrected gyro norm below which a sample is "not rotating" for the
 static re-convergence policy (:class:`StaticMonitor`): 9x the thesis IMU's per-sample noise norm
-(sqrt(3) x 3.2e-3), 18x BROAD's; a hovering multirotor's attitude loop moves more than this."""
+(sqrt(3) x 3.2e-3), 18x BROAD's. A hover qualifies (tested: the thesis flights' hover is checked
+and passes)."""
 
 STATIC_ACCEL_TOL_MPS2 = 0.5
-"""m/s^2: a sample is "not accelerating" when its specific-force norm is within this of g (8x
-the thesis IMU's per-axis noise; a lift-off or a landing exceeds it)."""
+"""m/s^2: a sample is "not accelerating vertically" when its specific-force norm is within this of
+g (8x the thesis IMU's per-axis noise; a lift-off or a landing exceeds it). A horizontal
+acceleration a raises the norm only by about a^2 / 2g (3 m/s^2: 0.45 m/s^2), so it is bounded
+at the check instead (STATIC_TILT_TOL_RAD)."""
 
-STATIC_WINDOW_S = 1.0
-"""s of consecutive static samples before the tilt is checked (in the thesis flights only the
-hover before the mission qualifies, and the check passes: tested bit for bit)."""
+STATIC_WINDOW_S = 2.0
+"""s of consecutive static samples before the tilt is checked (in the thesis flights the hover
+before the mission qualifies, and the check passes: tested bit for bit)."""
 
 STATIC_TILT_TOL_RAD = math.radians(5.0)
 """rad: at rest the mean specific force is gravity to the accelerometer's bias (0.3 deg for the
 thesis's bias x10); an estimate whose down is further than this from it has been knocked off (a
-gyro glitch, a saturated spin, a scale-factor error in a fast rotation) and, if the filter's
-covariance says otherwise, it is inconsistent."""
+gyro glitch, a saturated spin, a scale-factor error in a fast rotation). To this the check adds
+the largest tilt of the specific force that a held horizontal acceleration hidden in the
+episode's mean norm could cause, atan(a / g) with a = sqrt(|f|^2 - g^2) (2 m/s^2 held: 11.5 deg),
+so that a multirotor dashing at constant tilt (gyro quiet, accelerometer not a gravity
+reference) is not taken for a knocked-off filter."""
 
 
 class StaticMonitor:
@@ -91,23 +97,28 @@ class StaticMonitor:
     disturbance its model does not hold) corrects that error only as fast as its covariance
     allows, and Suh's adaptive scheme reads the lasting residual as external acceleration and
     shuts the accelerometer out for good (measured: a 0.1 s, 200 deg/s gyro glitch at rest left
-    Suh 20 deg off 20 s later). At rest the accelerometer is a gravity reference whatever the
+    Suh 20 deg off 10 s later). At rest the accelerometer is a gravity reference whatever the
     covariance says, so once a static episode (every sample: bias-corrected gyro norm below
     STATIC_RATE_RAD_S, specific-force norm within STATIC_ACCEL_TOL_MPS2 of g) has lasted
-    STATIC_WINDOW_S, :meth:`step` returns KNOCKED once if the estimate's down and the episode's
-    mean specific force disagree by more than STATIC_TILT_TOL_RAD (the filter then restores its
-    start covariance for attitude and gyro bias, state kept, and re-converges) or PASSED, then RECOVERING
-    for the rest of that episode (no external acceleration: Suh stays in its mode 1, or its own
-    residual would shut the accelerometer out again), MOVING otherwise (an episode that passed
-    the check, a hover included, changes nothing)."""
+    STATIC_WINDOW_S, :meth:`step` checks the estimate's down against the episode's mean
+    specific force, once per episode, and returns KNOCKED if they disagree by more than
+    STATIC_TILT_TOL_RAD plus the tilt a held horizontal acceleration could explain (the filter
+    then restores its start covariance for attitude and gyro bias, state kept, and
+    re-converges), else PASSED. After KNOCKED it returns RECOVERING for the rest of that episode
+    (Suh stays in its mode 1, or its own residual would shut the accelerometer out again);
+    otherwise MOVING (an episode that passed the check changes nothing, a hover included).
 
-    MOVING, RECOVERING, KNOCKED, PASSED = 0, 1, 2, 3  # PASSED: checked on this sample, in agreement
+    What an IMU alone cannot tell apart: a held tilt while accelerating horizontally *and*
+    downwards by about a_h^2 / 2g keeps the norm at g; such an episode of 2 s with a quiet gyro
+    would be taken for rest (docs/attitude_filters.md)."""
 
-    __slots__ = ("t", "sx", "sy", "sz", "checked", "knocked")
+    MOVING, RECOVERING, KNOCKED, PASSED = 0, 1, 2, 3
+
+    __slots__ = ("t", "sx", "sy", "sz", "sn", "checked", "knocked")
 
     def __init__(self):
         self.t = 0.0
-        self.sx = self.sy = self.sz = 0.0
+        self.sx = self.sy = self.sz = self.sn = 0.0
         self.checked = False
         self.knocked = False
 
@@ -117,13 +128,14 @@ class StaticMonitor:
         if r2 >= STATIC_RATE_RAD_S * STATIC_RATE_RAD_S or abs(an - GRAVITY) >= STATIC_ACCEL_TOL_MPS2:
             if self.t:
                 self.t = 0.0
-                self.sx = self.sy = self.sz = 0.0
+                self.sx = self.sy = self.sz = self.sn = 0.0
                 self.checked = self.knocked = False
             return 0
         self.t += dt
-        self.sx -= accel[0]
-        self.sy -= accel[1]
-        self.sz -= accel[2]
+        self.sx -= accel[0] * dt
+        self.sy -= accel[1] * dt
+        self.sz -= accel[2] * dt
+        self.sn += an * dt
         if self.t < STATIC_WINDOW_S:
             return 0
         if self.checked:
@@ -133,8 +145,10 @@ class StaticMonitor:
         dx, dy, dz = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
         cx, cy, cz = dy * self.sz - dz * self.sy, dz * self.sx - dx * self.sz, dx * self.sy - dy * self.sx
         ang = math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), dx * self.sx + dy * self.sy + dz * self.sz)
+        fn = self.sn / self.t  # the episode's mean specific-force norm
+        a_h = math.sqrt(max(fn * fn - GRAVITY * GRAVITY, 0.0))
         self.checked = True  # once per episode: a filter just restored has its own covariance to converge
-        self.knocked = ang > STATIC_TILT_TOL_RAD
+        self.knocked = ang > STATIC_TILT_TOL_RAD + math.atan2(a_h, GRAVITY)
         return 2 if self.knocked else 3
 
 

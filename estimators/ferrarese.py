@@ -113,8 +113,9 @@ class FerrareseParams:
     """Smallest sine of the gravity-field angle for a TRIAD solution (below: accelerometer-only
     update, counted as ``'triad_degenerate'``)."""
     static_reconverge: bool = True
-    """The static re-convergence policy (estimators.common.StaticMonitor): after 1 s at rest
-    with the estimate's down more than 5 deg from the accelerometer's, restore the start
+    """The static re-convergence policy (estimators.common.StaticMonitor): after 2 s at rest
+    with the estimate's down more than 5 deg (plus what a held horizontal acceleration could
+    explain) from the accelerometer's, restore the start
     covariance (state kept). In the thesis flights it checks in the hover
     before the mission and changes nothing (docs/attitude_filters.md, "Common policies")."""
 

@@ -113,8 +113,9 @@ class SuhParams:
     bias is learnt only through the accelerometer while tilted, which external acceleration
     corrupts."""
     static_reconverge: bool = True
-    """The static re-convergence policy (estimators.common.StaticMonitor): after 1 s at rest
-    with the estimate's down more than 5 deg from the accelerometer's, restore the start
+    """The static re-convergence policy (estimators.common.StaticMonitor): after 2 s at rest
+    with the estimate's down more than 5 deg (plus what a held horizontal acceleration could
+    explain) from the accelerometer's, restore the start
     covariance of attitude and gyro bias and clear the external-acceleration history, so that
     a knocked-off estimate is not locked out by its own residual. In the thesis flights it
     checks in the hover before the mission and changes nothing (docs/attitude_filters.md,

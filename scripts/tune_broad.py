@@ -62,9 +62,9 @@ def _trial_cost(task):
     try:
         r = broad.rmse_deg(broad.run_filter(tr, name, p), tr.q_ref, tr.movement)
     except (ValueError, FloatingPointError, np.linalg.LinAlgError):
-        return math.inf
+        return 1e6
     v = r["total_rmse_deg"]
-    return v if math.isfinite(v) else math.inf
+    return v if math.isfinite(v) else 1e6  # a diverged run: a large, JSON-safe cost
 
 
 def _params(name, values):
@@ -126,8 +126,9 @@ def search(ev: Evaluator, name: str, budget: int) -> dict:
     simplex = [x0] + [np.clip(x0 + np.eye(len(dims))[i] * (1.0 if x0[i] + 1.0 <= hi[i] else -1.0), lo, hi)
                       for i in range(len(dims))]
     try:
+        # maxfev counts the simplex's repeat of x0 (a memo hit): budget distinct points in all
         minimize(f, x0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
-                 options={"maxfev": max(1, budget - 1), "initial_simplex": np.array(simplex),
+                 options={"maxfev": budget, "initial_simplex": np.array(simplex),
                           "xatol": 0.02, "fatol": 0.005})
     except KeyboardInterrupt:
         print("  interrupted: keeping the best so far", flush=True)
@@ -161,6 +162,8 @@ def main(argv=None):
                     help="only the two-fold check, written to cv_<filter>.json (best_<filter>.json untouched)")
     ap.add_argument("--out", default="params/broad")
     a = ap.parse_args(argv)
+    if a.budget < 1:
+        ap.error("--budget: expected at least 1 evaluation")
     from quadsitl import broad
     from quadsitl.tune import params_class
 

@@ -227,9 +227,10 @@ def test_broad_cli_reads_a_params_file_and_refuses_an_excerpt_without_motion(tmp
     expected = broad.evaluate_trial(d / f"{EXCERPT_TRIAL}.mat", filters=("madgwick",), n_samples=12000,
                                     params={"madgwick": broad.broad_params("madgwick").__class__(beta=0.5, zeta=0.0)})
     assert s["mean"]["madgwick"] == pytest.approx(expected["rmse"]["madgwick"], rel=1e-12)
-    # the first 3000 samples are all rest: nothing to score, a clear error and exit 1
-    r = CliRunner().invoke(main, ["broad", str(d), "--samples", "3000", "--workers", "1", "--no-plots"])
-    assert r.exit_code == 1 and "no trial has a scored sample" in r.output
+    # the first 3000 samples are all rest: nothing to score, a clear error and exit 1, in JSON too
+    for extra in ([], ["--json"]):
+        r = CliRunner().invoke(main, ["broad", str(d), "--samples", "3000", "--workers", "1", "--no-plots", *extra])
+        assert r.exit_code == 1 and "no trial has a scored sample" in r.output
     # a params file for an unknown filter: exit 2 with the file named
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"filter": "mahony", "params": {}}))
@@ -258,9 +259,21 @@ def test_tune_broad_writes_a_file_that_broad_reproduces(tmp_path):
                         "--workers", "1", "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     doc = json.loads((out / "best_madgwick.json").read_text())
-    # the budget counts the search's calls; a repeated point (the start simplex holds the start) is not re-run
-    assert 1 < doc["evaluations"] <= 3 and doc["cost"] <= doc["cost_before"]
+    # the budget is the number of distinct points run (the start simplex's repeat of the start is not re-run)
+    assert doc["evaluations"] == 3 and doc["cost"] <= doc["cost_before"]
     assert doc["params"]["zeta"] == 0.0  # BROAD's base for Madgwick
     name, params = load_params_file(out / "best_madgwick.json")
     again = broad.evaluate_trial(d / f"{EXCERPT_TRIAL}.mat", filters=(name,), params={name: params})
     assert again["rmse"]["madgwick"]["total_rmse_deg"] == doc["cost"]
+
+
+def test_json_output_writes_an_unscored_trials_nan_as_null():
+    from quadsitl.commands.broad import _nan_to_none
+
+    doc = {"mean": {"dcm": _m(1.0, 0.5, 0.5)}, "trials": {"B": {"dcm": _m(math.nan, math.nan, math.nan)}},
+           "unscored_trials": ["B"], "x": [math.inf, 2.0]}
+    text = json.dumps(_nan_to_none(doc), allow_nan=False)  # raises on any NaN left
+    back = json.loads(text)
+    assert back["trials"]["B"]["dcm"] == {"total_rmse_deg": None, "heading_rmse_deg": None,
+                                          "inclination_rmse_deg": None}
+    assert back["mean"]["dcm"] == _m(1.0, 0.5, 0.5) and back["x"] == [None, 2.0]

@@ -16,7 +16,9 @@ import click
 @click.option("--params", "params_files", multiple=True, type=click.Path(exists=True, dir_okay=False),
               help="A filter's parameters from a `quadsitl tune` or scripts/tune_broad.py result file "
                    "(params/broad/best_<filter>.json: BROAD's protocol, one set tuned for all trials); "
-                   "repeat for several filters. Default: each filter's defaults (Madgwick with zeta 0).")
+                   "repeat for several filters. A file's fields replace the filter's class defaults "
+                   "(so a Madgwick file without zeta runs the default zeta, not BROAD's base 0). "
+                   "Default: each filter's defaults, Madgwick with zeta 0.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="broad", show_default=True,
               help="Directory for the figure broad_rmse.png (total RMSE per trial, ours beside BROAD's).")
 @click.option("--no-plots", is_flag=True, help="Skip the figure.")
@@ -31,8 +33,10 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
     from quadsitl.commands.estimate import load_params
 
     params, sources = {}, {}
-    for f in params_files:  # a later file for the same filter wins
+    for f in params_files:
         for name, prm in load_params([f]).items():
+            if name in sources:
+                click.echo(f"quadsitl broad: --params {f} replaces {sources[name]} for {name}", err=True)
             params[name], sources[name] = prm, str(f)
     d = broad.default_dir() if directory is None else directory
     paths = broad.trial_paths(d)
@@ -59,19 +63,20 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
     s["samples"] = samples
     if samples is not None:  # BROAD's published figures are whole trials: no like-for-like target
         s["target"] = None
-    if s["mean"] and not no_plots:
+    if not s["mean"]:
+        raise click.ClickException(
+            "no trial has a scored sample (motion phase with an optical reference)"
+            + (f" in its first {samples} samples; the trials start at rest: use a larger --samples or whole trials"
+               if samples is not None else ""))
+    if not no_plots:
         try:
             path = plot_rmse(s, out_dir)
             click.echo(f"figure: {path}", err=True)
         except ImportError:
             click.echo("quadsitl broad: matplotlib is missing, no figure (pip install 'quadsitl[plot]')", err=True)
-    if as_json:
-        click.echo(json.dumps(s, indent=2, sort_keys=True))
+    if as_json:  # NaN (an unscored trial's figures) as null: strict JSON
+        click.echo(json.dumps(_nan_to_none(s), indent=2, sort_keys=True, allow_nan=False))
         return
-    if not s["mean"]:
-        raise click.ClickException(
-            f"no trial has a scored sample (motion phase with an optical reference) in its first {samples} "
-            "samples; the trials start at rest: use a larger --samples or whole trials")
     cols = list(broad.FILTERS) + [f"broad_{a}" for a in ("madgwick", "mahony")]
     click.echo("BROAD total RMSE, deg (heading / inclination below)" + (f", first {samples} samples" if samples else ""))
     if params_files:
@@ -84,8 +89,8 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
             label = name if k == "total_rmse_deg" else "  " + k.split("_")[0]
             click.echo(f"{label:44s} " + " ".join(f"{v:10.3f}" for v in vals))
     if s["unscored_trials"]:
-        click.echo(f"not in the means (no motion phase in the first {samples} samples): "
-                   + ", ".join(s["unscored_trials"]))
+        click.echo("not in the means (no scored sample" + (f" in the first {samples} samples" if samples else "")
+                   + "): " + ", ".join(s["unscored_trials"]))
     pm = s["broad_published_mean_same_trials"]
     for k in broad.METRICS:
         vals = [s["mean"][c][k] for c in broad.FILTERS] + [pm[a][k] if a in pm else float("nan") for a in ("madgwick", "mahony")]
@@ -101,6 +106,18 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
         click.echo(f"Target (best filter beats BROAD's Madgwick mean total on these {s['n_trials']} trials): "
                    + ("MET" if t["met"] else "MISSED")
                    + f" - {t['best_filter']} {t['ours_total_deg']:.3f} deg vs Madgwick {t['broad_madgwick_total_deg']:.3f} deg")
+
+
+def _nan_to_none(x):
+    import math
+
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _nan_to_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_nan_to_none(v) for v in x]
+    return x
 
 
 def plot_rmse(s: dict, out_dir) -> str:
