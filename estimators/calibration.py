@@ -301,3 +301,69 @@ def hard_iron_least_squares(mag_b) -> tuple:
     h2 = x[3] + float(b @ b)
     spread = float(np.sqrt(max(np.linalg.eigvalsh(np.cov(m.T)).min(), 0.0)))
     return b, math.sqrt(h2) if h2 > 0.0 else float("nan"), spread
+
+
+def hard_iron_known_norm(mag_b, field_norm: float, noise_std: float, b0=None, prior_std: float | None = None,
+                         max_iter: int = 20) -> tuple:
+    """Hard iron from readings ``m_k = R_k H + b + eps`` when |H| is known (the IGRF intensity,
+    as the Crassidis EKF assumes): Gauss-Newton on ``r_k(b) = |m_k - b| - |H|``, whose noise is
+    the radial part of eps, std ``noise_std`` (docs/position_and_calibration.md, "Crassidis
+    start-up").  Knowing |H| is what the linear step lacks: from readings on a cone (a vehicle
+    tilting and turning but never upside down) it pins b down long before the linear step's
+    free ``c = |H|^2 - |b|^2`` lets it.
+
+    A zero-mean Gaussian prior on b of 1-sigma ``prior_std`` (default ``2 |H|``: no information,
+    it only keeps the normal equations regular when the readings span fewer than three
+    directions) is part of the objective, so the returned covariance is honest on directions the
+    readings do not observe.  ``b0`` is the start (default zero); a step that raises the
+    objective is halved (at most 30 times).
+
+    Returns ``(b, cov, rms)``: b (unit of the readings), its covariance at the solution
+    ``(J'J / noise_std^2 + I / prior_std^2)^-1``, and the RMS of ``r_k``."""
+    m = np.asarray(mag_b, float).reshape(-1, 3)
+    if m.shape[0] < 4 or not np.all(np.isfinite(m)):
+        raise ValueError(f"mag_b: expected at least 4 finite readings, got {m.shape[0]} (finite: {bool(np.all(np.isfinite(m)))})")
+    for name, v in (("field_norm", field_norm), ("noise_std", noise_std)):
+        if not (math.isfinite(v) and v > 0.0):
+            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+    p = 2.0 * field_norm if prior_std is None else float(prior_std)
+    if not (math.isfinite(p) and p > 0.0):
+        raise ValueError(f"prior_std must be a finite number > 0, got {prior_std!r}")
+    # scaled by |H| for conditioning: b, m and sigma in units of |H|
+    s = 1.0 / field_norm
+    ms = m * s
+    w = 1.0 / (noise_std * s) ** 2
+    wp = 1.0 / (p * s) ** 2
+    b = np.zeros(3) if b0 is None else np.asarray(b0, float).reshape(3) * s
+    if not np.all(np.isfinite(b)):
+        raise ValueError(f"b0: expected 3 finite numbers, got {b0!r}")
+
+    def residual(bv):
+        d = ms - bv
+        n = np.sqrt(np.einsum("ij,ij->i", d, d))
+        return d, n, n - 1.0
+
+    def objective(r, bv):
+        return w * float(r @ r) + wp * float(bv @ bv)
+
+    d, n, r = residual(b)
+    cost = objective(r, b)
+    for _ in range(max_iter):
+        J = -d / np.maximum(n, 1e-12)[:, None]
+        A = w * (J.T @ J) + wp * np.eye(3)
+        step = -np.linalg.solve(A, w * (J.T @ r) + wp * b)
+        for _ in range(30):
+            bn = b + step
+            dn, nn, rn = residual(bn)
+            cn = objective(rn, bn)
+            if cn <= cost:
+                break
+            step = 0.5 * step
+        else:
+            break  # no descent along the Gauss-Newton direction: at the minimum to rounding
+        b, d, n, r, cost = bn, dn, nn, rn, cn
+        if float(np.linalg.norm(step)) < 1e-9:
+            break
+    J = -d / np.maximum(n, 1e-12)[:, None]
+    cov = np.linalg.inv(w * (J.T @ J) + wp * np.eye(3)) * field_norm**2
+    return b * field_norm, cov, float(np.sqrt(np.mean(r * r))) * field_norm

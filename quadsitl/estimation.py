@@ -33,7 +33,8 @@ import numpy as np
 
 from estimators import dcm, ferrarese, madgwick, suh
 from estimators.common import yaw_turned
-from estimators.calibration import CrassidisMagCalibrator, ImuRestCalibrator, MagOffsetLearner, hard_iron_least_squares
+from estimators.calibration import (CrassidisMagCalibrator, ImuRestCalibrator, MagOffsetLearner, hard_iron_known_norm,
+                                    hard_iron_least_squares)
 from estimators.base import MAX_DT_S
 from estimators.position import earth_accel
 from estimators.position_ardupilot import Params as ApParams
@@ -79,6 +80,10 @@ MAG_CALIBRATIONS = ("none", "premerlani", "crassidis")
 REST_MIN_SAMPLES = 25  # gyro samples for a rest calibration (0.1 s at 250 Hz: noise / 5)
 MAG_START_SAMPLES = 40  # at least this many readings in the linear solution (5 s at 8 Hz)
 MAG_START_SIGMA_T = 0.5e-6  # T, its 1-sigma when the EKF starts: 1.2 deg of heading on 23 uT
+# the known-norm fit starts the EKF only if its residual is noise: RMS of |m - b| - |H| below this
+# times the per-axis noise (the radial part of isotropic noise has that std; a wrong |H| or a
+# disturbed field shows as more)
+MAG_START_RMS_FACTOR = 3.0
 MAG_BUFFER_MAX = 2000  # readings kept while waiting (4 min at 8 Hz)
 MAG_P0_BIAS_T = 1.0e-6  # T, 1-sigma of the linear solution's hard iron
 MAG_P0_SOFT_IRON = 1e-6  # D held at 0: the HMR3300 compensates soft iron (see docs)
@@ -262,6 +267,7 @@ class EstimatorCore:
         self.mag_calibrator = None  # built on the first magnetometer sample
         self._mag_p0_bias = MAG_P0_BIAS_T  # the Crassidis EKF's start 1-sigma on b
         self._mag_buffer = []
+        self._mag_start_b = None  # the known-norm fit's last solution (its next start)
         self._realign_heading = False
         self.rest_calibrator = ImuRestCalibrator() if cfg.rest_calibration_s > 0.0 else None
         self.gyro_offset_b = np.zeros(3)  # the at-rest gyro bias, subtracted before the filters
@@ -310,22 +316,48 @@ class EstimatorCore:
                                       p0_bias=p0_bias, p0_soft_iron=MAG_P0_SOFT_IRON)
 
     def _crassidis_start(self, m: np.ndarray) -> None:
-        """Collect readings until their spread pins the hard iron down, then start the EKF at
-        the linear least-squares solution. The EKF alone, started at b = 0 with |b| ~ |H|/3 and
-        the take-off's single attitude, over-converges along the one observed direction and
-        then gates every later reading out (measured; docs/position_and_calibration.md).
-        Criterion: the least-squares 1-sigma ``|H| sigma / (spread sqrt(N))`` (the regressor
-        2 m varies by the spread, the equation's noise is 2 |H| sigma) below MAG_START_SIGMA_T."""
+        """Collect readings until they pin the hard iron down, then start the EKF there. The EKF
+        alone, started at b = 0 with |b| ~ |H|/3 and the take-off's single attitude,
+        over-converges along the one observed direction and then gates every later reading out
+        (measured; docs/position_and_calibration.md, "Crassidis start-up").
+
+        Every 8 readings (from MAG_START_SAMPLES on) two fits are tried, the first to pass wins:
+
+        * once the IGRF intensity is known (the first fix), the known-norm Gauss-Newton fit
+          (``hard_iron_known_norm``, the |H| the EKF will use), when its largest 1-sigma is below
+          MAG_START_SIGMA_T, its residual is noise (RMS below MAG_START_RMS_FACTOR x the per-axis
+          noise: the norm fits the readings) and |b| < |H|. Readings on a circle (a level yaw
+          turn: radius a = 90 deg - dip as seen from the centre) fit two spheres of radius |H|
+          exactly, the true one and its mirror image through the circle's plane, 2 |H| cos a
+          away; |b| < |H| rejects the mirror for any hard iron below |H| (2 cos a - 1):
+          0.74 |H| = 35 uT at the thesis's 60.7 deg dip;
+        * else the linear step, when its 1-sigma ``|H| sigma / (spread sqrt(N))`` is below
+          MAG_START_SIGMA_T (it needs no norm: a wrong |H| cannot stop the start)."""
         buf = self._mag_buffer
         buf.append(m)
         n = len(buf)
         if n < MAG_START_SAMPLES or n % 8:
             return
-        b, _, spread = hard_iron_least_squares(np.array(buf))
+        arr = np.array(buf)
         norm = self.field[0] if self.field is not None else self.config.mag_field_norm_t
-        if spread > 0.0 and norm * self.config.mag_noise_std_t / (spread * math.sqrt(n)) < MAG_START_SIGMA_T:
-            self.mag_calibrator = self._crassidis(bias0=b)
+        noise = self.config.mag_noise_std_t
+        start = None
+        if self.field is not None:
+            b, cov, rms = hard_iron_known_norm(arr, norm, noise, b0=self._mag_start_b)
+            # |b| < |H|: off the fit's mirror solution (see the docstring)
+            self._mag_start_b = b if np.all(np.isfinite(b)) and float(np.linalg.norm(b)) < norm else None
+            if (self._mag_start_b is not None and float(np.sqrt(np.max(np.diag(cov)))) < MAG_START_SIGMA_T
+                    and rms < MAG_START_RMS_FACTOR * noise):
+                start, how = b, "mag_start_known_norm"
+        if start is None:
+            bl, _, spread = hard_iron_least_squares(arr)
+            if spread > 0.0 and norm * noise / (spread * math.sqrt(n)) < MAG_START_SIGMA_T:
+                start, how = bl, "mag_start_linear"
+        if start is not None:
+            self.counters[how] = self.counters.get(how, 0) + 1
+            self.mag_calibrator = self._crassidis(bias0=start)
             self._mag_buffer = []
+            self._mag_start_b = None
         elif n >= MAG_BUFFER_MAX:
             del buf[: n - MAG_BUFFER_MAX // 2]
 

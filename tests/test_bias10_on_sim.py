@@ -82,28 +82,71 @@ def test_suh_learns_the_z_gyro_bias_through_the_compass(rec):
 
 
 def _dcm_yaw_after_calibration_start(rec, realign: bool):
-    from quadsitl.frames import euler_error
+    from quadsitl.frames import euler_error, quat_to_dcm
 
     core = EstimatorCore(CoreConfig(attitude=("dcm",), mag_heading_realign=realign))  # true north (IGRF)
-    errs, t_start = [], None
+    errs, t_start, tilt_deg = [], None, None
     for k, f in enumerate(rec.frames):
         o = core.process(f.imu, f.mag, f.baro, f.gps)
         if t_start is None and core.mag_calibrator is not None:
             t_start = f.imu.t_s
+            # the angle between the estimate's and the truth's earth down, in the body
+            d_est, d_true = quat_to_dcm(o.q_nb)[2], quat_to_dcm(rec.truth["q_nb"][k])[2]
+            tilt_deg = float(np.degrees(np.arccos(np.clip(d_est @ d_true, -1.0, 1.0))))
         if t_start is not None and f.imu.t_s - t_start <= 2.0:
             errs.append(abs(np.degrees(euler_error(o.q_nb, rec.truth["q_nb"][k]))[2]))
-    return t_start, np.array(errs), core
+    return t_start, np.array(errs), core, tilt_deg
 
 
 def test_heading_is_realigned_when_the_calibration_starts(rec):
-    """Until the in-flight calibration starts (~26 s) the filters steer on the raw field; at the
-    start the core turns each filter about the vertical onto the calibrated reading.
-    Bound: the calibration starts at 1-sigma 0.5 uT on the 23 uT horizontal field (1.2 deg), the
-    reading has 0.1 uT of noise (0.25 deg), a 2 deg tilt error moves the horizontal field's
-    direction by up to 2 tan(60.7 deg) = 3.6 deg: < 5 deg over the 2 s after; without the re-alignment the
-    DCM still carries most of the raw field's error (11 deg RMS in [26, 40) s, measured)."""
-    t_on, with_it, core = _dcm_yaw_after_calibration_start(rec, True)
-    t_off, without, _ = _dcm_yaw_after_calibration_start(rec, False)
+    """Until the in-flight calibration starts the filters steer on the raw field; at the start
+    the core turns each filter about the vertical onto the calibrated reading.
+    Bound on the heading right after the turn: the calibration starts at 1-sigma 0.5 uT on the
+    23 uT horizontal field (1.2 deg), the reading has 0.1 uT of noise (0.25 deg), and the turn
+    projects the reading through the filter's own tilt: a tilt error e moves the horizontal
+    field's direction by up to e tan(60.7 deg) (the DCM's e when the known-norm fit starts the
+    calibration, ~16 s, is several degrees: its roll still carries the ten-times gyro bias).
+    Over the 2 s after, the DCM without the re-alignment still carries most of the raw field's
+    error: the mean with it is below half of that."""
+    import math
+
+    t_on, with_it, core, tilt = _dcm_yaw_after_calibration_start(rec, True)
+    t_off, without, _, _ = _dcm_yaw_after_calibration_start(rec, False)
     assert t_on is not None and t_on == t_off and core.counters.get("heading_realign") == 1
-    assert np.mean(with_it) < 5.0
+    assert with_it[0] < 1.2 + 0.25 + tilt * math.tan(math.radians(60.7)), (with_it[0], tilt)
     assert np.mean(with_it) < 0.5 * np.mean(without)
+
+
+def _calibration_start(rec, **cfg):
+    core = EstimatorCore(CoreConfig(attitude=("dcm",), **cfg))
+    mags = []
+    for f in rec.frames:
+        core.process(f.imu, f.mag, f.baro, f.gps)
+        if f.mag is not None:
+            mags.append(f.mag.mag_b)
+        if core.mag_calibrator is not None:
+            return core, f.imu.t_s, np.array(mags)
+    return core, None, np.array(mags)
+
+
+def test_the_known_norm_fit_starts_the_calibration_earlier():
+    """With the IGRF intensity known (fix at t = 0), the core starts its Crassidis EKF on the
+    known-norm fit (docs/position_and_calibration.md, "Crassidis start-up"): at that moment the
+    linear step's own criterion on the same readings is still above the 0.5 uT threshold, and
+    the start's hard iron is within 1 uT of the truth (the threshold's 1-sigma is 0.5 uT per
+    axis, 2 sigma on its largest axis). Without a known norm (a fixed declination: no IGRF) the
+    core falls back to the linear step, later."""
+    import math
+
+    from estimators.calibration import hard_iron_least_squares
+    from quadsitl.estimation import MAG_START_SIGMA_T
+
+    rec = record_flight(load_scenario("thesis-bias10").replace(duration_s=40.0))
+    core, t_known, mags = _calibration_start(rec)
+    assert core.counters.get("mag_start_known_norm") == 1 and t_known is not None
+    _, _, spread = hard_iron_least_squares(mags)
+    assert core.field[0] * core.config.mag_noise_std_t / (spread * math.sqrt(len(mags))) > MAG_START_SIGMA_T
+    assert np.linalg.norm(core.mag_calibrator.bias_b - HARD_IRON_T) < 1.0e-6, core.mag_calibrator.bias_b
+    core_l, t_linear, _ = _calibration_start(rec, declination_deg=2.5)
+    assert core_l.counters.get("mag_start_linear") == 1 and "mag_start_known_norm" not in core_l.counters
+    assert t_linear is None or t_linear > t_known

@@ -1,0 +1,146 @@
+"""The in-flight magnetometer calibration's start: the known-norm hard-iron fit
+(`estimators.calibration.hard_iron_known_norm`) and the core's start rule
+(`EstimatorCore._crassidis_start`; docs/position_and_calibration.md, "Crassidis start-up").
+
+The readings are ``m_k = R_k' H + b + eps_k`` with the thesis's field (47.1 uT, dip 60.7 deg) and
+HMR3300 noise (0.1 uT per axis), over the attitudes a multirotor flies: roll and pitch within
++-20 deg, yaw anywhere (a cone about body z, never upside down).
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from estimators.calibration import hard_iron_known_norm, hard_iron_least_squares
+
+H_T = 47.1e-6
+DIP = math.radians(60.7)
+H_N = H_T * np.array([math.cos(DIP), 0.0, math.sin(DIP)])
+NOISE_T = 0.1e-6
+B_TRUE = np.array([10e-6, -5e-6, 15e-6])  # thesis-bias10's hard iron
+
+
+def cone_readings(n, rng, tilt_deg=20.0, noise=NOISE_T, b=B_TRUE):
+    eul = np.column_stack([rng.uniform(0, 360, n), rng.uniform(-tilt_deg, tilt_deg, n), rng.uniform(-tilt_deg, tilt_deg, n)])
+    r_nb = Rotation.from_euler("ZYX", eul, degrees=True)
+    return r_nb.inv().apply(H_N) + b + noise * rng.standard_normal((n, 3))
+
+
+def test_known_norm_fit_equals_scipy_least_squares():
+    """Oracle: scipy's trust-region least squares on the same residual |m - b| - |H| (the
+    prior of 2 |H| moves the optimum by (sigma / 2|H|)^2 relative, 1e-9 of b: far below 1e-3 sigma)."""
+    rng = np.random.default_rng(7)
+    m = cone_readings(120, rng)
+    b, cov, rms = hard_iron_known_norm(m, H_T, NOISE_T)
+    ref = least_squares(lambda x: np.linalg.norm(m - x * 1e-6, axis=1) / 1e-6 - H_T / 1e-6, np.zeros(3),
+                        xtol=1e-14, ftol=1e-14, gtol=1e-14).x * 1e-6
+    sd = np.sqrt(np.diag(cov))
+    assert np.all(np.abs(b - ref) < 1e-3 * sd), (b, ref, sd)
+    assert abs(rms - np.sqrt(np.mean((np.linalg.norm(m - ref, axis=1) - H_T) ** 2))) < 1e-12
+
+
+def test_known_norm_covariance_is_honest():
+    """Monte Carlo over 300 noise draws of the same attitudes: the spread of b matches the
+    returned covariance. The sample std of 300 draws has a relative std of 1/sqrt(600) = 4 %;
+    bound 15 % (3.7 of those). The mean is within 4 sigma / sqrt(300) of the truth (the fit's
+    bias is second order in the noise)."""
+    rng = np.random.default_rng(11)
+    clean = cone_readings(80, rng, noise=0.0)
+    sols = []
+    for _ in range(300):
+        b, cov, _ = hard_iron_known_norm(clean + NOISE_T * rng.standard_normal(clean.shape), H_T, NOISE_T)
+        sols.append(b)
+    sols = np.array(sols)
+    sd = np.sqrt(np.diag(cov))
+    assert np.all(np.abs(sols.std(axis=0) / sd - 1.0) < 0.15), (sols.std(axis=0), sd)
+    assert np.all(np.abs(sols.mean(axis=0) - B_TRUE) < 4 * sd / math.sqrt(300)), sols.mean(axis=0) - B_TRUE
+
+
+def takeoff_then_arc(n_arc, rng):
+    """The thesis flight's first readings: 100 at one attitude (12.5 s of take-off and settle at
+    8 Hz), then ``n_arc`` while the vehicle yaws 40 deg and tilts by up to 10 deg."""
+    s = np.linspace(0.0, 1.0, n_arc)
+    eul = np.vstack([np.zeros((100, 3)), np.column_stack([40 * s, -8 * np.sin(3 * s), 10 * np.sin(2 * s)])])
+    r_nb = Rotation.from_euler("ZYX", eul, degrees=True)
+    return r_nb.inv().apply(H_N) + B_TRUE + NOISE_T * rng.standard_normal((len(eul), 3))
+
+
+def test_known_norm_pins_the_hard_iron_down_where_the_linear_step_cannot():
+    """Why the core tries it first: 5 s of manoeuvre after the take-off. The linear step's free
+    c = |H|^2 - |b|^2 trades against b along the readings' mean direction; knowing |H| removes
+    that. Against the core's 0.5 uT start threshold (MAG_START_SIGMA_T): the known-norm fit's
+    1-sigma is below it and its error within 4 of its sigma, the linear step's own criterion
+    |H| sigma / (spread sqrt(N)) is 7 times above it."""
+    from quadsitl.estimation import MAG_START_RMS_FACTOR, MAG_START_SIGMA_T
+
+    m = takeoff_then_arc(40, np.random.default_rng(3))
+    b, cov, rms = hard_iron_known_norm(m, H_T, NOISE_T)
+    sd = np.sqrt(np.diag(cov))
+    assert np.max(sd) < MAG_START_SIGMA_T and np.all(np.abs(b - B_TRUE) < 4 * sd), (b - B_TRUE, sd)
+    assert rms < MAG_START_RMS_FACTOR * NOISE_T
+    _, _, spread = hard_iron_least_squares(m)
+    assert H_T * NOISE_T / (spread * math.sqrt(len(m))) > 5 * MAG_START_SIGMA_T
+
+
+def test_known_norm_covariance_on_the_takeoff_geometry():
+    """The same covariance check as above on the narrow geometry where the problem is most
+    nonlinear (100 level readings and a 3 s arc), 200 noise draws: std within 15 %."""
+    rng = np.random.default_rng(21)
+    sols, sds = [], []
+    for _ in range(200):
+        b, cov, _ = hard_iron_known_norm(takeoff_then_arc(24, rng), H_T, NOISE_T)
+        sols.append(b)
+        sds.append(np.sqrt(np.diag(cov)))
+    assert np.all(np.abs(np.std(sols, axis=0) / np.mean(sds, axis=0) - 1.0) < 0.15)
+
+
+def test_known_norm_cannot_start_on_one_attitude():
+    """One attitude: the norm fixes b along the reading's direction only. On the other two the
+    covariance has the noise floor |H| / sqrt(N) (the noise turns the readings' directions by
+    sigma / |H|, which the linearisation reads as information); with MAG_BUFFER_MAX readings,
+    the most the core keeps, that is 1.05 uT, above the 0.5 uT start threshold."""
+    from quadsitl.estimation import MAG_BUFFER_MAX, MAG_START_SIGMA_T
+
+    rng = np.random.default_rng(5)
+    n = MAG_BUFFER_MAX
+    m = Rotation.from_euler("ZYX", [30, 5, -3], degrees=True).inv().apply(H_N) + B_TRUE + NOISE_T * rng.standard_normal((n, 3))
+    _, cov, _ = hard_iron_known_norm(m, H_T, NOISE_T)
+    ev = np.sort(np.sqrt(np.linalg.eigvalsh(cov)))
+    assert ev[0] < 0.01e-6
+    assert ev[1] > MAG_START_SIGMA_T and abs(ev[1] / (H_T / math.sqrt(n)) - 1.0) < 0.3, ev
+
+
+def test_known_norm_bad_input():
+    m = cone_readings(10, np.random.default_rng(1))
+    for bad in (m[:3], np.vstack([m, [np.nan, 0, 0]])):
+        with pytest.raises(ValueError, match="mag_b"):
+            hard_iron_known_norm(bad, H_T, NOISE_T)
+    for kw in ({"field_norm": 0.0}, {"field_norm": math.inf}, {"noise_std": -1.0}):
+        args = {"field_norm": H_T, "noise_std": NOISE_T} | kw
+        with pytest.raises(ValueError, match=next(iter(kw))):
+            hard_iron_known_norm(m, **args)
+    with pytest.raises(ValueError, match="prior_std"):
+        hard_iron_known_norm(m, H_T, NOISE_T, prior_std=0.0)
+    with pytest.raises(ValueError, match="b0"):
+        hard_iron_known_norm(m, H_T, NOISE_T, b0=[np.nan, 0, 0])
+
+
+def test_a_level_yaw_turn_has_a_mirror_solution_that_the_core_refuses():
+    """Readings on a circle (a level yaw turn) lie on two spheres of radius |H|: about the true
+    centre and about its mirror image through the circle's plane, 2 |H| cos(90 deg - dip) =
+    82 uT away along body z. Gauss-Newton from zero finds the true one; started beyond the
+    plane it finds the mirror, which fits as well (residual = noise) but has |b| > |H|, what
+    the core's start rule refuses (EstimatorCore._crassidis_start)."""
+    rng = np.random.default_rng(9)
+    yaw = np.linspace(0.0, 360.0, 96, endpoint=False)
+    r_nb = Rotation.from_euler("ZYX", np.column_stack([yaw, np.zeros(96), np.zeros(96)]), degrees=True)
+    m = r_nb.inv().apply(H_N) + B_TRUE + NOISE_T * rng.standard_normal((96, 3))
+    b, _, rms = hard_iron_known_norm(m, H_T, NOISE_T)
+    assert np.linalg.norm(b - B_TRUE) < 0.1e-6 and rms < 3 * NOISE_T
+    mirror = B_TRUE + np.array([0.0, 0.0, 2 * H_T * math.sin(DIP)])
+    bm, _, rms_m = hard_iron_known_norm(m, H_T, NOISE_T, b0=mirror + 5e-6)
+    assert np.linalg.norm(bm - mirror) < 0.1e-6 and rms_m < 3 * NOISE_T
+    assert np.linalg.norm(bm) > H_T > np.linalg.norm(b)
