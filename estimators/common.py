@@ -328,6 +328,34 @@ def yaw_turned(q, angle_rad: float) -> tuple:
     return (c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w)
 
 
+def release_direction(P: np.ndarray, idx: slice, u, var0: float) -> np.ndarray:
+    """Covariance ``P`` with the information along the unit vector ``u`` of the sub-state
+    ``idx`` forgotten: that component's variance set to ``var0`` and its correlations with
+    everything else to zero, the rest kept. ``P' = G P G^T + var0 e e^T`` with ``G`` the identity
+    but ``I - u u^T`` on ``idx`` and ``e`` = u on ``idx``: positive semi-definite whenever P is.
+    Used when a measurement's past information is known to have been wrong (the raw compass
+    before the in-flight calibration: docs/kalman_attitude.md 1.11)."""
+    u = np.asarray(u, dtype=float)
+    u = u / float(np.linalg.norm(u))
+    T = np.eye(3) - np.outer(u, u)
+    out = np.array(P, dtype=float, copy=True)
+    out[:, idx] = out[:, idx] @ T
+    out[idx, :] = T @ out[idx, :]
+    out[idx, idx] += var0 * np.outer(u, u)
+    return out
+
+
+def released_var(current: float, start: float, std_rad_s: float | None, scale: float) -> float:
+    """The variance :func:`release_direction` sets: ``scale std^2`` (``scale`` the filter's
+    covariance unit per (rad/s)^2) but not below ``current`` and not above ``start``; the
+    start variance when ``std_rad_s`` is None."""
+    if std_rad_s is None:
+        return float(start)
+    if not (math.isfinite(std_rad_s) and std_rad_s >= 0.0):
+        raise ValueError(f"std_rad_s must be a finite number >= 0, got {std_rad_s!r}")
+    return float(min(max(current, scale * std_rad_s * std_rad_s), start))
+
+
 class AveragedGpsGravity:
     """ArduPilot's like-with-like GPS correction for filters that fuse a gravity direction
     (docs/attitude_filters.md, Madgwick section): integrates the measured specific force in the

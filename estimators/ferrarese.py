@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt  # noqa: F401
-from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, quat_to_rows
+from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, quat_to_rows, release_direction, released_var as _released_var
 from quadsitl.frames import GRAVITY, IDENTITY_Q, mag_field_ned
 
 Q = slice(0, 4)
@@ -118,6 +118,14 @@ class FerrareseParams:
     explain) from the accelerometer's, restore the start
     covariance (state kept). In the thesis flights it checks in the hover
     before the mission and changes nothing (docs/attitude_filters.md, "Common policies")."""
+    release_bias_on_realign: bool = True
+    """When the core re-aligns the heading as its in-flight magnetometer calibration starts,
+    also forget what the raw field taught about the body-z gyro bias: its variance raised to
+    (|turn| / t_raw)^2, the heading the raw field had wrong over the time it was fused, capped
+    at the start variance, uncorrelated (:meth:`FerrareseFilter.release_vertical_gyro_bias`).
+    On by default: at that moment Ferrarese's vertical bias is ~0.01 rad/s off with a
+    covariance that says it is known (thesis-bias10 yaw 4.53 -> 3.37 deg on seeds 1-10, 4.26 ->
+    3.53 on seeds 11-20; nominal 1.43 -> 1.43 and 1.53 -> 1.67; docs/kalman_attitude.md 1.11)."""
 
     @classmethod
     def thesis(cls, **overrides) -> "FerrareseParams":
@@ -144,7 +152,8 @@ class FerrareseParams:
             raise ValueError(f"mag_inclination_rad must be in (-pi/2, pi/2) rad, got {self.mag_inclination_rad!r}")
         if not (isinstance(self.gps_timeout_s, (int, float)) and 0.0 < self.gps_timeout_s <= 60.0):
             raise ValueError(f"gps_timeout_s must be in (0, 60] s, got {self.gps_timeout_s!r}")
-        for name in ("accel_only_update", "use_gps_accel", "gps_accel_average", "static_reconverge"):
+        for name in ("accel_only_update", "use_gps_accel", "gps_accel_average", "static_reconverge",
+                     "release_bias_on_realign"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
 
@@ -396,6 +405,14 @@ class FerrareseFilter:
         P[:4, :] = L @ P[:4, :]
         P[:, :4] = P[:, :4] @ L.T
         self._P = P
+
+    def release_vertical_gyro_bias(self, std_rad_s: float | None = None) -> None:
+        """Forget what the filter has learnt about the gyro bias about body z (its heading rate
+        on a multirotor): that component's variance set to (std_rad_s)^2, but not below what it
+        is and not above the start variance (None: the start variance), uncorrelated with the
+        rest, the estimate kept (the same rule as Suh's; docs/kalman_attitude.md 1.11)."""
+        var = _released_var(self._P[6, 6], self._P0[6, 6], std_rad_s, NOISE_SCALE)
+        self._P = release_direction(self._P, slice(4, 7), (0.0, 0.0, 1.0), var)
 
     def shift_gyro_bias(self, delta_b) -> None:
         """From now on the gyro input is the raw reading minus ``delta_b`` (rad/s, a bias

@@ -34,12 +34,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, finite_sample  # noqa: F401
-from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, yaw_turned
+from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, release_direction, released_var as _released_var, yaw_turned
 from estimators.triad import DegenerateObservation, triad_dcm
 from quadsitl.frames import G_N, GRAVITY, IDENTITY_Q, dcm_to_quat, mag_field_ned
 
 ATT = slice(0, 3)
 BG = slice(3, 6)
+_EZ = np.array([0.0, 0.0, 1.0])  # body z
 BA = slice(6, 9)
 N_STATE = 9
 
@@ -120,6 +121,13 @@ class SuhParams:
     a knocked-off estimate is not locked out by its own residual. In the thesis flights it
     checks in the hover before the mission and changes nothing (docs/attitude_filters.md,
     "Common policies")."""
+    release_bias_on_realign: bool = False
+    """When the core re-aligns the heading as its in-flight magnetometer calibration starts,
+    also forget what the raw field taught about the body-z gyro bias (its variance raised to
+    (|turn| / t_raw)^2, capped at the start variance: :meth:`SuhFilter.release_vertical_gyro_bias`).
+    Off by default: with ``mag_bias_update`` Suh's vertical bias is already within ~0.002 rad/s
+    when the calibration starts, and releasing it lets the calibrator's first seconds move it
+    (seeds 1-10, thesis-bias10 yaw 2.23 -> 2.51 deg; docs/kalman_attitude.md 1.11)."""
     init_att_std_rad: float = 0.1
     """Initial attitude standard deviation per axis, rad (P0 of q_err is (std/2)^2)."""
     init_gyro_bias_std: float = 0.01
@@ -151,7 +159,8 @@ class SuhParams:
             raise ValueError(f"mag_inclination_rad must be in (-pi/2, pi/2) rad, got {self.mag_inclination_rad!r}")
         if not (isinstance(self.gps_timeout_s, (int, float)) and 0.0 < self.gps_timeout_s <= 60.0):
             raise ValueError(f"gps_timeout_s must be in (0, 60] s, got {self.gps_timeout_s!r}")
-        for name in ("adaptive_ext_acc", "use_gps_accel", "mag_bias_update", "gps_accel_average", "static_reconverge"):
+        for name in ("adaptive_ext_acc", "use_gps_accel", "mag_bias_update", "gps_accel_average", "static_reconverge",
+                     "release_bias_on_realign"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         _positive("gps_accel_noise_var", self.gps_accel_noise_var, "(m/s^2)^2")
@@ -436,6 +445,20 @@ class SuhFilter:
         """Turn the attitude estimate about the earth's vertical by ``delta_rad`` (a heading
         re-alignment, e.g. when the magnetometer calibration starts); the rest of the state stays."""
         self._q = np.array(yaw_turned(self._q, delta_rad))
+
+    def release_vertical_gyro_bias(self, std_rad_s: float | None = None) -> None:
+        """Forget what the filter has learnt about the gyro bias about body z, the sensor axis
+        nearest the earth's vertical on a multirotor (its heading rate): that component's
+        variance set to (std_rad_s)^2, but not below what it is and not above the start variance
+        (None: the start variance), uncorrelated with the rest, the estimate kept. The core
+        calls it (where ``release_bias_on_realign``) with the heading re-alignment when the
+        in-flight magnetometer calibration starts: the raw field the filter fused until then
+        taught it a wrong heading (turned away) and a wrong heading rate. Body z and not the
+        exact vertical: releasing along a vertical tilted by a few degrees puts that fraction
+        of the start variance on the horizontal biases, which the thrust-driven accelerometer
+        update then moves (docs/kalman_attitude.md 1.11)."""
+        z = BG.start + 2
+        self._P = release_direction(self._P, BG, _EZ, _released_var(self._P[z, z], self._P0[z, z], std_rad_s, 1.0))
 
     def shift_gyro_bias(self, delta_b) -> None:
         """From now on the gyro input is the raw reading minus ``delta_b`` (rad/s, a bias

@@ -147,7 +147,10 @@ class CoreConfig:
     ``mag_offsets_t``: a pre-flight hard-iron estimate (T, body FRD, SUBTRACTED from the raw
     reading; quadsitl.compass_cal), None = none: 'crassidis' starts its EKF there on the first
     reading, with ``mag_offsets_sigma_t`` (T, 1-sigma per axis) as its start covariance;
-    'premerlani' starts learning from it; 'none' subtracts it."""
+    'premerlani' starts learning from it; 'none' subtracts it.
+    ``mag_heading_realign``: when the in-flight calibration starts, turn every filter's heading
+    onto the first calibrated reading (and, where its ``release_bias_on_realign`` parameter
+    says so, release its body-z gyro bias; docs/kalman_attitude.md 1.11)."""
 
     attitude: tuple = ("dcm", "madgwick", "suh", "ferrarese")
     position: str = "kalman"
@@ -268,6 +271,8 @@ class EstimatorCore:
         self._mag_p0_bias = MAG_P0_BIAS_T  # the Crassidis EKF's start 1-sigma on b
         self._mag_buffer = []
         self._mag_start_b = None  # the known-norm fit's last solution (its next start)
+        self._t_first_mag = None  # s, the first magnetometer sample since the reset
+        self._t_now = None
         self._realign_heading = False
         self.rest_calibrator = ImuRestCalibrator() if cfg.rest_calibration_s > 0.0 else None
         self.gyro_offset_b = np.zeros(3)  # the at-rest gyro bias, subtracted before the filters
@@ -402,7 +407,14 @@ class EstimatorCore:
             hx = (1 - 2 * (y * y + z * z)) * m[0] + 2 * (x * y - w * z) * m[1] + 2 * (x * z + w * y) * m[2]
             hy = 2 * (x * y + w * z) * m[0] + (1 - 2 * (x * x + z * z)) * m[1] + 2 * (y * z - w * x) * m[2]
             if math.hypot(hx, hy) > 0.0:
-                f.turn_heading(-math.atan2(hy, hx))
+                turn = -math.atan2(hy, hx)
+                f.turn_heading(turn)
+                if getattr(getattr(f, "params", None), "release_bias_on_realign", False):
+                    # the raw field's heading error, |turn| at the end, built up over the time
+                    # the filter fused it: it can have taught a vertical bias error of about
+                    # |turn| / that time (docs/kalman_attitude.md 1.11)
+                    t_raw = max(self._t_now - self._t_first_mag, 1.0)
+                    f.release_vertical_gyro_bias(abs(turn) / t_raw)
                 self.counters["heading_realign"] = self.counters.get("heading_realign", 0) + 1
 
     @property
@@ -492,6 +504,9 @@ class EstimatorCore:
             c, s = math.cos(self.declination_rad), math.sin(self.declination_rad)
             a = self._accel_ref_n
             ref = np.array([c * a[0] + s * a[1], -s * a[0] + c * a[1], a[2]])
+        if mag is not None and self._t_first_mag is None:
+            self._t_first_mag = t
+        self._t_now = t
         mag_b = None if mag is None else self._calibrated_mag(mag.mag_b)
         gyro_b = imu.gyro_b
         if self.rest_calibrator is not None:

@@ -150,3 +150,24 @@ def test_the_known_norm_fit_starts_the_calibration_earlier():
     core_l, t_linear, _ = _calibration_start(rec, declination_deg=2.5)
     assert core_l.counters.get("mag_start_linear") == 1 and "mag_start_known_norm" not in core_l.counters
     assert t_linear is None or t_linear > t_known
+
+
+def test_the_realignment_releases_ferrareses_vertical_bias_only(rec):
+    """At the heading re-alignment the core calls release_vertical_gyro_bias(|turn| / t_raw) on
+    the filters whose ``release_bias_on_realign`` says so (Ferrarese's default on, Suh's off;
+    docs/kalman_attitude.md 1.11). Here the turn is ~18 deg after ~16 s of raw field, 0.02 rad/s,
+    above Ferrarese's start std 0.01 rad/s, so its body-z bias variance goes back to the start
+    value (one update later: within 10 %); Suh's stays where it had shrunk."""
+    core = EstimatorCore(CoreConfig(attitude=("ferrarese", "suh")))
+    before = None
+    for f in rec.frames:
+        prev = {k: core.filters[k].covariance for k in ("ferrarese", "suh")}
+        core.process(f.imu, f.mag, f.baro, f.gps)
+        if core.counters.get("heading_realign"):
+            before = prev
+            break
+    assert before is not None, "no re-alignment in the flight"
+    fe, su = core.filters["ferrarese"], core.filters["suh"]
+    assert before["ferrarese"][6, 6] < 0.5 * fe._P0[6, 6]
+    assert fe.covariance[6, 6] > 0.9 * fe._P0[6, 6]
+    assert su.covariance[5, 5] < 0.5 * su._P0[5, 5] and abs(su.covariance[5, 5] / before["suh"][5, 5] - 1.0) < 0.1

@@ -144,3 +144,70 @@ def test_a_level_yaw_turn_has_a_mirror_solution_that_the_core_refuses():
     bm, _, rms_m = hard_iron_known_norm(m, H_T, NOISE_T, b0=mirror + 5e-6)
     assert np.linalg.norm(bm - mirror) < 0.1e-6 and rms_m < 3 * NOISE_T
     assert np.linalg.norm(bm) > H_T > np.linalg.norm(b)
+
+
+# ------------------------------------------------------------------ the re-alignment's bias release
+
+
+def test_release_direction_forgets_one_direction_and_keeps_the_rest():
+    """release_direction(P, idx, u, v): u' P' u = v, no correlation of that component with any
+    other state, every direction of idx orthogonal to u and every state outside idx as before,
+    and P' positive semi-definite."""
+    from estimators.common import release_direction
+
+    rng = np.random.default_rng(4)
+    a = rng.standard_normal((9, 9))
+    P = a @ a.T
+    u = np.array([0.2, -0.3, 0.93])
+    u /= np.linalg.norm(u)
+    idx = slice(3, 6)
+    Q = release_direction(P, idx, u, 2.5)
+    e = np.zeros(9)
+    e[idx] = u
+    assert abs(e @ Q @ e - 2.5) < 1e-12
+    w = Q @ e - 2.5 * e  # the component's covariance with every state but itself
+    assert np.abs(w).max() < 1e-12
+    v = np.zeros(9)
+    v[idx] = np.cross(u, [1.0, 0.0, 0.0])
+    assert abs(v @ Q @ v - v @ P @ v) < 1e-9
+    keep = np.r_[0:3, 6:9]
+    assert np.array_equal(Q[np.ix_(keep, keep)], P[np.ix_(keep, keep)])
+    assert np.linalg.eigvalsh(Q).min() > -1e-12
+
+
+@pytest.mark.parametrize("name", ["suh", "ferrarese"])
+def test_kalman_filters_release_the_body_z_gyro_bias(name):
+    """After 30 s at rest, release_vertical_gyro_bias() sets the body-z gyro-bias
+    variance back to its start value and its correlations to zero; the state and every other
+    entry of P stay."""
+    from quadsitl.estimation import ATTITUDE_FILTERS
+
+    f = ATTITUDE_FILTERS[name][1](ATTITUDE_FILTERS[name][0]())
+    rng = np.random.default_rng(2)
+    for k in range(7500):  # 30 s at 250 Hz, the compass at ~8 Hz
+        f.update([0.01, -0.02, 0.03] + 0.003 * rng.standard_normal(3), [0.0, 0.0, -9.80665] + 0.06 * rng.standard_normal(3),
+                 [2.3e-5, 0.0, 4.1e-5] if k % 31 == 0 else None, 0.004)
+    P0 = f.covariance
+    q0, b0 = f.q_nb.copy(), f.gyro_bias_b.copy()
+    z = {"suh": 5, "ferrarese": 6}[name]
+    start_var = f._P0[z, z]
+    assert P0[z, z] < 0.9 * start_var  # it had learnt something to forget
+    f.release_vertical_gyro_bias()
+    P1 = f.covariance
+    assert P1[z, z] == start_var
+    assert np.all(np.delete(P1[z], z) == 0.0)
+    others = [i for i in range(P1.shape[0]) if i != z]
+    assert np.array_equal(P1[np.ix_(others, others)], P0[np.ix_(others, others)])
+    assert np.array_equal(f.q_nb, q0) and np.array_equal(f.gyro_bias_b, b0)
+
+
+def test_released_var_is_bounded_by_the_current_and_the_start_variance():
+    from estimators.common import released_var
+
+    assert released_var(1e-8, 1e-4, None, 1.0) == 1e-4
+    assert released_var(1e-8, 1e-4, 0.003, 1.0) == pytest.approx(9e-6)
+    assert released_var(1e-8, 1e-4, 0.05, 1.0) == 1e-4  # capped at the start
+    assert released_var(2e-5, 1e-4, 0.001, 1.0) == 2e-5  # never below what it is
+    assert released_var(1e-8, 5.0, 0.003, 5e4) == pytest.approx(0.45)  # Ferrarese's scale
+    with pytest.raises(ValueError, match="std_rad_s"):
+        released_var(1e-8, 1e-4, float("nan"), 1.0)
