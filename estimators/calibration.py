@@ -367,3 +367,40 @@ def hard_iron_known_norm(mag_b, field_norm: float, noise_std: float, b0=None, pr
     J = -d / np.maximum(n, 1e-12)[:, None]
     cov = np.linalg.inv(w * (J.T @ J) + wp * np.eye(3)) * field_norm**2
     return b * field_norm, cov, float(np.sqrt(np.mean(r * r))) * field_norm
+
+
+def known_norm_start(mag_b, field_norm: float, noise_std: float, sigma_max: float, b0=None,
+                     rms_sigmas: float = 4.0) -> tuple:
+    """Whether the known-norm fit (:func:`hard_iron_known_norm`) of ``mag_b`` may start a
+    magnetometer calibration. Returns ``(b, cov, status)``; ``status`` is
+
+    * ``'implausible'``: b not finite or |b| >= |H| (not a hard iron a compass works with);
+    * ``'residual'``: the RMS of ``|m - b| - |H|`` above ``noise_std (1 + rms_sigmas /
+      sqrt(2 N))``, i.e. more than ``rms_sigmas`` standard deviations of an RMS of N noise
+      terms above the noise (a wrong |H|, a disturbed field, more noise than configured);
+    * ``'sigma'``: the largest 1-sigma of b at or above ``sigma_max``;
+    * ``'ambiguous'``: a second fit started at b's mirror image through the readings' plane
+      (the plane of their two largest spreads) converges elsewhere, farther than 5 sigma, and
+      fits as well (its RMS within the same limit). Readings on a circle (a level yaw turn) lie
+      on two spheres of radius |H| exactly, and on a narrow band nearly so; the data cannot
+      choose, so the start waits for more attitudes (docs/position_and_calibration.md);
+    * ``'ok'``.
+    """
+    m = np.asarray(mag_b, float).reshape(-1, 3)
+    b, cov, rms = hard_iron_known_norm(m, field_norm, noise_std, b0=b0)
+    n = m.shape[0]
+    rms_max = noise_std * (1.0 + rms_sigmas / math.sqrt(2.0 * n))
+    if not (np.all(np.isfinite(b)) and float(np.linalg.norm(b)) < field_norm):
+        return b, cov, "implausible"
+    if rms >= rms_max:
+        return b, cov, "residual"
+    sd = float(np.sqrt(np.max(np.diag(cov))))
+    if sd >= sigma_max:
+        return b, cov, "sigma"
+    c = m.mean(axis=0)
+    normal = np.linalg.eigh(np.cov(m.T))[1][:, 0]
+    mirror0 = b + 2.0 * float((c - b) @ normal) * normal
+    bm, _, rms_m = hard_iron_known_norm(m, field_norm, noise_std, b0=mirror0)
+    if rms_m < rms_max and float(np.linalg.norm(bm - b)) > 5.0 * sd:
+        return b, cov, "ambiguous"
+    return b, cov, "ok"

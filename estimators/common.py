@@ -345,15 +345,18 @@ def release_direction(P: np.ndarray, idx: slice, u, var0: float) -> np.ndarray:
     return out
 
 
-def released_var(current: float, start: float, std_rad_s: float | None, scale: float) -> float:
-    """The variance :func:`release_direction` sets: ``scale std^2`` (``scale`` the filter's
-    covariance unit per (rad/s)^2) but not below ``current`` and not above ``start``; the
-    start variance when ``std_rad_s`` is None."""
+def released_var(current: float, start: float, std_rad_s: float | None, scale: float) -> float | None:
+    """The variance :func:`release_direction` should set: ``scale std^2`` (``scale`` the
+    filter's covariance unit per (rad/s)^2), at most ``start``; the start variance when
+    ``std_rad_s`` is None. None when that is not above ``current``: then nothing is released
+    (zeroing the correlations alone would only throw information away)."""
     if std_rad_s is None:
-        return float(start)
-    if not (math.isfinite(std_rad_s) and std_rad_s >= 0.0):
+        var = float(start)
+    elif not (math.isfinite(std_rad_s) and std_rad_s >= 0.0):
         raise ValueError(f"std_rad_s must be a finite number >= 0, got {std_rad_s!r}")
-    return float(min(max(current, scale * std_rad_s * std_rad_s), start))
+    else:
+        var = float(min(scale * std_rad_s * std_rad_s, start))
+    return var if var > current else None
 
 
 class AveragedGpsGravity:

@@ -408,11 +408,12 @@ class FerrareseFilter:
 
     def release_vertical_gyro_bias(self, std_rad_s: float | None = None) -> None:
         """Forget what the filter has learnt about the gyro bias about body z (its heading rate
-        on a multirotor): that component's variance set to (std_rad_s)^2, but not below what it
-        is and not above the start variance (None: the start variance), uncorrelated with the
+        on a multirotor): that component's variance raised to (std_rad_s)^2, at most the start
+        variance (None: the start variance; nothing changes when that is not above what it is), uncorrelated with the
         rest, the estimate kept (the same rule as Suh's; docs/kalman_attitude.md 1.11)."""
         var = _released_var(self._P[6, 6], self._P0[6, 6], std_rad_s, NOISE_SCALE)
-        self._P = release_direction(self._P, slice(4, 7), (0.0, 0.0, 1.0), var)
+        if var is not None:
+            self._P = release_direction(self._P, slice(4, 7), (0.0, 0.0, 1.0), var)
 
     def shift_gyro_bias(self, delta_b) -> None:
         """From now on the gyro input is the raw reading minus ``delta_b`` (rad/s, a bias

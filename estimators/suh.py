@@ -40,8 +40,8 @@ from quadsitl.frames import G_N, GRAVITY, IDENTITY_Q, dcm_to_quat, mag_field_ned
 
 ATT = slice(0, 3)
 BG = slice(3, 6)
-_EZ = np.array([0.0, 0.0, 1.0])  # body z
 BA = slice(6, 9)
+_EZ = np.array([0.0, 0.0, 1.0])  # body z
 N_STATE = 9
 
 _I3 = np.eye(3)
@@ -449,8 +449,8 @@ class SuhFilter:
     def release_vertical_gyro_bias(self, std_rad_s: float | None = None) -> None:
         """Forget what the filter has learnt about the gyro bias about body z, the sensor axis
         nearest the earth's vertical on a multirotor (its heading rate): that component's
-        variance set to (std_rad_s)^2, but not below what it is and not above the start variance
-        (None: the start variance), uncorrelated with the rest, the estimate kept. The core
+        variance raised to (std_rad_s)^2, at most the start variance (None: the start variance;
+        nothing changes when that is not above what it is), uncorrelated with the rest, the estimate kept. The core
         calls it (where ``release_bias_on_realign``) with the heading re-alignment when the
         in-flight magnetometer calibration starts: the raw field the filter fused until then
         taught it a wrong heading (turned away) and a wrong heading rate. Body z and not the
@@ -458,7 +458,9 @@ class SuhFilter:
         of the start variance on the horizontal biases, which the thrust-driven accelerometer
         update then moves (docs/kalman_attitude.md 1.11)."""
         z = BG.start + 2
-        self._P = release_direction(self._P, BG, _EZ, _released_var(self._P[z, z], self._P0[z, z], std_rad_s, 1.0))
+        var = _released_var(self._P[z, z], self._P0[z, z], std_rad_s, 1.0)
+        if var is not None:
+            self._P = release_direction(self._P, BG, _EZ, var)
 
     def shift_gyro_bias(self, delta_b) -> None:
         """From now on the gyro input is the raw reading minus ``delta_b`` (rad/s, a bias

@@ -33,8 +33,8 @@ import numpy as np
 
 from estimators import dcm, ferrarese, madgwick, suh
 from estimators.common import yaw_turned
-from estimators.calibration import (CrassidisMagCalibrator, ImuRestCalibrator, MagOffsetLearner, hard_iron_known_norm,
-                                    hard_iron_least_squares)
+from estimators.calibration import (CrassidisMagCalibrator, ImuRestCalibrator, MagOffsetLearner, hard_iron_least_squares,
+                                    known_norm_start)
 from estimators.base import MAX_DT_S
 from estimators.position import earth_accel
 from estimators.position_ardupilot import Params as ApParams
@@ -80,10 +80,10 @@ MAG_CALIBRATIONS = ("none", "premerlani", "crassidis")
 REST_MIN_SAMPLES = 25  # gyro samples for a rest calibration (0.1 s at 250 Hz: noise / 5)
 MAG_START_SAMPLES = 40  # at least this many readings in the linear solution (5 s at 8 Hz)
 MAG_START_SIGMA_T = 0.5e-6  # T, its 1-sigma when the EKF starts: 1.2 deg of heading on 23 uT
-# the known-norm fit starts the EKF only if its residual is noise: RMS of |m - b| - |H| below this
-# times the per-axis noise (the radial part of isotropic noise has that std; a wrong |H| or a
-# disturbed field shows as more)
-MAG_START_RMS_FACTOR = 3.0
+# the known-norm fit starts the EKF only if its residual is noise: the RMS of |m - b| - |H| (each
+# term the radial part of the noise, std sigma) at most this many of its own sampling standard
+# deviations, sigma / sqrt(2 N), above sigma (estimators.calibration.known_norm_start)
+MAG_START_RMS_SIGMAS = 4.0
 MAG_BUFFER_MAX = 2000  # readings kept while waiting (4 min at 8 Hz)
 MAG_P0_BIAS_T = 1.0e-6  # T, 1-sigma of the linear solution's hard iron
 MAG_P0_SOFT_IRON = 1e-6  # D held at 0: the HMR3300 compensates soft iron (see docs)
@@ -272,6 +272,7 @@ class EstimatorCore:
         self._mag_buffer = []
         self._mag_start_b = None  # the known-norm fit's last solution (its next start)
         self._t_first_mag = None  # s, the first magnetometer sample since the reset
+        self.mag_start_sigma_t = None  # the calibration start's 1-sigma per axis (T)
         self._t_now = None
         self._realign_heading = False
         self.rest_calibrator = ImuRestCalibrator() if cfg.rest_calibration_s > 0.0 else None
@@ -299,6 +300,7 @@ class EstimatorCore:
                 self.inclination_rad = self.field[1]
                 self.filters = {n: ATTITUDE_FILTERS[n][1](self._attitude_params(n)) for n in self.config.attitude}
                 self.counters["field_reinit"] += 1
+                self._t_first_mag = None  # the new filters fuse the field from the next sample
             cal = self.mag_calibrator
             if isinstance(cal, CrassidisMagCalibrator) and abs(cal.field_norm / self.field[0] - 1.0) > 0.005:
                 # the EKF scales everything by |H|: carry its estimate over to the IGRF norm
@@ -329,13 +331,10 @@ class EstimatorCore:
         Every 8 readings (from MAG_START_SAMPLES on) two fits are tried, the first to pass wins:
 
         * once the IGRF intensity is known (the first fix), the known-norm Gauss-Newton fit
-          (``hard_iron_known_norm``, the |H| the EKF will use), when its largest 1-sigma is below
-          MAG_START_SIGMA_T, its residual is noise (RMS below MAG_START_RMS_FACTOR x the per-axis
-          noise: the norm fits the readings) and |b| < |H|. Readings on a circle (a level yaw
-          turn: radius a = 90 deg - dip as seen from the centre) fit two spheres of radius |H|
-          exactly, the true one and its mirror image through the circle's plane, 2 |H| cos a
-          away; |b| < |H| rejects the mirror for any hard iron below |H| (2 cos a - 1):
-          0.74 |H| = 35 uT at the thesis's 60.7 deg dip;
+          (``hard_iron_known_norm``, the |H| the EKF will use) when ``known_norm_start`` passes
+          it: |b| < |H|, its residual noise (RMS at most MAG_START_RMS_SIGMAS of its sampling
+          std above the per-axis noise), its largest 1-sigma below MAG_START_SIGMA_T, and no
+          mirror solution that fits as well (a level yaw turn has one: the data cannot choose);
         * else the linear step, when its 1-sigma ``|H| sigma / (spread sqrt(N))`` is below
           MAG_START_SIGMA_T (it needs no norm: a wrong |H| cannot stop the start)."""
         buf = self._mag_buffer
@@ -348,18 +347,20 @@ class EstimatorCore:
         noise = self.config.mag_noise_std_t
         start = None
         if self.field is not None:
-            b, cov, rms = hard_iron_known_norm(arr, norm, noise, b0=self._mag_start_b)
-            # |b| < |H|: off the fit's mirror solution (see the docstring)
-            self._mag_start_b = b if np.all(np.isfinite(b)) and float(np.linalg.norm(b)) < norm else None
-            if (self._mag_start_b is not None and float(np.sqrt(np.max(np.diag(cov)))) < MAG_START_SIGMA_T
-                    and rms < MAG_START_RMS_FACTOR * noise):
-                start, how = b, "mag_start_known_norm"
+            b, cov, status = known_norm_start(arr, norm, noise, MAG_START_SIGMA_T, b0=self._mag_start_b,
+                                              rms_sigmas=MAG_START_RMS_SIGMAS)
+            # warm start the next fit only from a credible one (never from a refused mirror)
+            self._mag_start_b = b if status in ("ok", "sigma") else None
+            if status == "ok":
+                start, how, sig = b, "mag_start_known_norm", np.sqrt(np.diag(cov))
         if start is None:
             bl, _, spread = hard_iron_least_squares(arr)
-            if spread > 0.0 and norm * noise / (spread * math.sqrt(n)) < MAG_START_SIGMA_T:
-                start, how = bl, "mag_start_linear"
+            sl = norm * noise / (spread * math.sqrt(n)) if spread > 0.0 else math.inf
+            if sl < MAG_START_SIGMA_T:
+                start, how, sig = bl, "mag_start_linear", np.full(3, sl)
         if start is not None:
             self.counters[how] = self.counters.get(how, 0) + 1
+            self.mag_start_sigma_t = sig
             self.mag_calibrator = self._crassidis(bias0=start)
             self._mag_buffer = []
             self._mag_start_b = None

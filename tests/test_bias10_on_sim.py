@@ -129,27 +129,28 @@ def _calibration_start(rec, **cfg):
     return core, None, np.array(mags)
 
 
-def test_the_known_norm_fit_starts_the_calibration_earlier():
+def test_the_known_norm_fit_starts_the_calibration_earlier(rec):
     """With the IGRF intensity known (fix at t = 0), the core starts its Crassidis EKF on the
     known-norm fit (docs/position_and_calibration.md, "Crassidis start-up"): at that moment the
     linear step's own criterion on the same readings is still above the 0.5 uT threshold, and
-    the start's hard iron is within 1 uT of the truth (the threshold's 1-sigma is 0.5 uT per
-    axis, 2 sigma on its largest axis). Without a known norm (a fixed declination: no IGRF) the
-    core falls back to the linear step, later."""
+    the start's hard iron is within 4 of the fit's own 1-sigma of the truth on every axis.
+    Without a known norm (a fixed declination: no IGRF) the core falls back to the linear
+    step, which starts later in the same 60 s flight."""
     import math
 
     from estimators.calibration import hard_iron_least_squares
     from quadsitl.estimation import MAG_START_SIGMA_T
 
-    rec = record_flight(load_scenario("thesis-bias10").replace(duration_s=40.0))
     core, t_known, mags = _calibration_start(rec)
     assert core.counters.get("mag_start_known_norm") == 1 and t_known is not None
     _, _, spread = hard_iron_least_squares(mags)
     assert core.field[0] * core.config.mag_noise_std_t / (spread * math.sqrt(len(mags))) > MAG_START_SIGMA_T
-    assert np.linalg.norm(core.mag_calibrator.bias_b - HARD_IRON_T) < 1.0e-6, core.mag_calibrator.bias_b
+    sig = core.mag_start_sigma_t
+    assert np.all(sig < MAG_START_SIGMA_T)
+    assert np.all(np.abs(core.mag_calibrator.bias_b - HARD_IRON_T) < 4 * sig), (core.mag_calibrator.bias_b, sig)
     core_l, t_linear, _ = _calibration_start(rec, declination_deg=2.5)
     assert core_l.counters.get("mag_start_linear") == 1 and "mag_start_known_norm" not in core_l.counters
-    assert t_linear is None or t_linear > t_known
+    assert t_linear is not None and t_linear > t_known
 
 
 def test_the_realignment_releases_ferrareses_vertical_bias_only(rec):
@@ -168,6 +169,23 @@ def test_the_realignment_releases_ferrareses_vertical_bias_only(rec):
             break
     assert before is not None, "no re-alignment in the flight"
     fe, su = core.filters["ferrarese"], core.filters["suh"]
-    assert before["ferrarese"][6, 6] < 0.5 * fe._P0[6, 6]
+    assert before["ferrarese"][6, 6] < 0.9 * fe._P0[6, 6]  # it had shrunk: something to release
     assert fe.covariance[6, 6] > 0.9 * fe._P0[6, 6]
     assert su.covariance[5, 5] < 0.5 * su._P0[5, 5] and abs(su.covariance[5, 5] / before["suh"][5, 5] - 1.0) < 0.1
+
+
+def test_a_small_turn_releases_nothing():
+    """On the nominal flight the raw field's hard iron is a tenth of bias x10's: the turn is
+    ~2 deg after ~16 s, 0.0025 rad/s, below what Ferrarese's body-z bias std already is
+    (~0.007 rad/s), so the release changes nothing (zeroing the correlations alone would only
+    lose information): the flight equals, bit for bit, the one with the release off."""
+    from estimators.ferrarese import FerrareseParams
+
+    nominal = record_flight(load_scenario("thesis").replace(duration_s=25.0))
+    on = replay(nominal, CoreConfig(attitude=("ferrarese",)))
+    off = replay(nominal, CoreConfig(attitude=("ferrarese",), params={"ferrarese": FerrareseParams(release_bias_on_realign=False)}))
+    assert np.array_equal(on.q_est["ferrarese"], off.q_est["ferrarese"])
+    core = EstimatorCore(CoreConfig(attitude=("ferrarese",)))
+    for f in nominal.frames:
+        core.process(f.imu, f.mag, f.baro, f.gps)
+    assert core.counters.get("heading_realign") == 1  # the re-alignment did happen in the flight

@@ -74,13 +74,13 @@ def test_known_norm_pins_the_hard_iron_down_where_the_linear_step_cannot():
     that. Against the core's 0.5 uT start threshold (MAG_START_SIGMA_T): the known-norm fit's
     1-sigma is below it and its error within 4 of its sigma, the linear step's own criterion
     |H| sigma / (spread sqrt(N)) is 7 times above it."""
-    from quadsitl.estimation import MAG_START_RMS_FACTOR, MAG_START_SIGMA_T
+    from quadsitl.estimation import MAG_START_SIGMA_T
 
     m = takeoff_then_arc(40, np.random.default_rng(3))
     b, cov, rms = hard_iron_known_norm(m, H_T, NOISE_T)
     sd = np.sqrt(np.diag(cov))
     assert np.max(sd) < MAG_START_SIGMA_T and np.all(np.abs(b - B_TRUE) < 4 * sd), (b - B_TRUE, sd)
-    assert rms < MAG_START_RMS_FACTOR * NOISE_T
+    assert rms < NOISE_T * (1 + 4 / math.sqrt(2 * len(m)))  # the core's residual rule
     _, _, spread = hard_iron_least_squares(m)
     assert H_T * NOISE_T / (spread * math.sqrt(len(m))) > 5 * MAG_START_SIGMA_T
 
@@ -128,12 +128,15 @@ def test_known_norm_bad_input():
         hard_iron_known_norm(m, H_T, NOISE_T, b0=[np.nan, 0, 0])
 
 
-def test_a_level_yaw_turn_has_a_mirror_solution_that_the_core_refuses():
+def test_a_level_yaw_turn_has_a_mirror_solution_that_the_start_rule_refuses():
     """Readings on a circle (a level yaw turn) lie on two spheres of radius |H|: about the true
     centre and about its mirror image through the circle's plane, 2 |H| cos(90 deg - dip) =
     82 uT away along body z. Gauss-Newton from zero finds the true one; started beyond the
-    plane it finds the mirror, which fits as well (residual = noise) but has |b| > |H|, what
-    the core's start rule refuses (EstimatorCore._crassidis_start)."""
+    plane it finds the mirror, which fits as well (residual = noise). known_norm_start, the
+    core's rule, refuses either as 'ambiguous': it fits again from the mirror image and finds
+    a second solution as good."""
+    from estimators.calibration import known_norm_start
+
     rng = np.random.default_rng(9)
     yaw = np.linspace(0.0, 360.0, 96, endpoint=False)
     r_nb = Rotation.from_euler("ZYX", np.column_stack([yaw, np.zeros(96), np.zeros(96)]), degrees=True)
@@ -143,7 +146,35 @@ def test_a_level_yaw_turn_has_a_mirror_solution_that_the_core_refuses():
     mirror = B_TRUE + np.array([0.0, 0.0, 2 * H_T * math.sin(DIP)])
     bm, _, rms_m = hard_iron_known_norm(m, H_T, NOISE_T, b0=mirror + 5e-6)
     assert np.linalg.norm(bm - mirror) < 0.1e-6 and rms_m < 3 * NOISE_T
-    assert np.linalg.norm(bm) > H_T > np.linalg.norm(b)
+    assert known_norm_start(m, H_T, NOISE_T, 0.5e-6)[2] == "ambiguous"
+    assert known_norm_start(m, H_T, NOISE_T, 0.5e-6, b0=mirror + 5e-6)[2] in ("ambiguous", "implausible")
+
+
+def test_at_low_dip_the_mirror_is_refused_where_the_norm_rule_alone_would_pass_it():
+    """The review's case: dip 20 deg, |H| 35 uT, hard iron (5, -3, -15) uT, a level yaw turn.
+    From zero, Gauss-Newton lands on the mirror (24 uT off, |b| < |H|, 1-sigma 0.03 uT, so the
+    |b| < |H| rule alone would pass it). On an exact circle it fits as well as the truth and the
+    mirror check refuses it ('ambiguous'); with +-0.5 deg of wobble its residual is ~1.6 sigma
+    and the residual rule (4 sampling sigmas: 1.22 sigma at N = 160) refuses it first. With the
+    vehicle tilting +-20 deg the data choose, and the start is accepted near the truth."""
+    from estimators.calibration import known_norm_start
+
+    h, dip, b_true = 35e-6, math.radians(20.0), np.array([5e-6, -3e-6, -15e-6])
+    h_n = h * np.array([math.cos(dip), 0.0, math.sin(dip)])
+    rng = np.random.default_rng(13)
+    n = 160
+    eul = np.column_stack([np.linspace(0, 360, n, endpoint=False), rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n)])
+    m = Rotation.from_euler("ZYX", eul, degrees=True).inv().apply(h_n) + b_true + NOISE_T * rng.standard_normal((n, 3))
+    b, cov, status = known_norm_start(m, h, NOISE_T, 0.5e-6)
+    assert status == "residual" and abs(b[2] - b_true[2]) > 20e-6, (status, b - b_true)
+    circle = eul.copy()
+    circle[:, 1:] = 0.0
+    mc = Rotation.from_euler("ZYX", circle, degrees=True).inv().apply(h_n) + b_true + NOISE_T * rng.standard_normal((n, 3))
+    assert known_norm_start(mc, h, NOISE_T, 0.5e-6)[2] == "ambiguous"
+    eul[:, 1:] = rng.uniform(-20, 20, (n, 2))
+    m = Rotation.from_euler("ZYX", eul, degrees=True).inv().apply(h_n) + b_true + NOISE_T * rng.standard_normal((n, 3))
+    b, cov, status = known_norm_start(m, h, NOISE_T, 0.5e-6)
+    assert status == "ok" and np.all(np.abs(b - b_true) < 4 * np.sqrt(np.diag(cov))), (status, b - b_true)
 
 
 # ------------------------------------------------------------------ the re-alignment's bias release
@@ -199,15 +230,26 @@ def test_kalman_filters_release_the_body_z_gyro_bias(name):
     others = [i for i in range(P1.shape[0]) if i != z]
     assert np.array_equal(P1[np.ix_(others, others)], P0[np.ix_(others, others)])
     assert np.array_equal(f.q_nb, q0) and np.array_equal(f.gyro_bias_b, b0)
+    # below the cap: the variance is scale x std^2 (Ferrarese's P is on NOISE_SCALE), and a std
+    # below what the filter has changes nothing
+    from estimators.ferrarese import NOISE_SCALE
+
+    scale = {"suh": 1.0, "ferrarese": NOISE_SCALE}[name]
+    f.release_vertical_gyro_bias(0.001)
+    assert np.array_equal(f.covariance, P1)
+    f._P = P0.copy()
+    std = 0.5 * math.sqrt(start_var / scale)
+    f.release_vertical_gyro_bias(std)
+    assert f.covariance[z, z] == pytest.approx(scale * std * std, rel=1e-12)
 
 
-def test_released_var_is_bounded_by_the_current_and_the_start_variance():
+def test_released_var_is_bounded_by_the_start_variance_and_never_lowers():
     from estimators.common import released_var
 
     assert released_var(1e-8, 1e-4, None, 1.0) == 1e-4
     assert released_var(1e-8, 1e-4, 0.003, 1.0) == pytest.approx(9e-6)
     assert released_var(1e-8, 1e-4, 0.05, 1.0) == 1e-4  # capped at the start
-    assert released_var(2e-5, 1e-4, 0.001, 1.0) == 2e-5  # never below what it is
+    assert released_var(2e-5, 1e-4, 0.001, 1.0) is None  # not above what it is: nothing to release
     assert released_var(1e-8, 5.0, 0.003, 5e4) == pytest.approx(0.45)  # Ferrarese's scale
     with pytest.raises(ValueError, match="std_rad_s"):
         released_var(1e-8, 1e-4, float("nan"), 1.0)
