@@ -124,8 +124,9 @@ class FerrareseParams:
     (|turn| / t_raw)^2, the heading the raw field had wrong over the time it was fused, capped
     at the start variance, uncorrelated (:meth:`FerrareseFilter.release_vertical_gyro_bias`).
     On by default: at that moment Ferrarese's vertical bias is ~0.01 rad/s off with a
-    covariance that says it is known (thesis-bias10 yaw 4.53 -> 3.37 deg on seeds 1-10, 4.26 ->
-    3.53 on seeds 11-20; nominal 1.43 -> 1.43 and 1.53 -> 1.67; docs/kalman_attitude.md 1.11)."""
+    covariance that counts the raw field as information (thesis-bias10 yaw 4.51 -> 3.39 deg
+    on seeds 1-10, 4.24 -> 3.54 on seeds 11-20; nominal unchanged, 1.42 and 1.52: the small
+    turn releases nothing; docs/kalman_attitude.md 1.11)."""
 
     @classmethod
     def thesis(cls, **overrides) -> "FerrareseParams":

@@ -127,7 +127,8 @@ class SuhParams:
     (|turn| / t_raw)^2, capped at the start variance: :meth:`SuhFilter.release_vertical_gyro_bias`).
     Off by default: with ``mag_bias_update`` Suh's vertical bias is already within ~0.002 rad/s
     when the calibration starts, and releasing it lets the calibrator's first seconds move it
-    (seeds 1-10, thesis-bias10 yaw 2.23 -> 2.51 deg; docs/kalman_attitude.md 1.11)."""
+    (seeds 1-10, thesis-bias10 yaw 2.23 -> 2.51 deg, measured before the no-op rule;
+    docs/kalman_attitude.md 1.11)."""
     init_att_std_rad: float = 0.1
     """Initial attitude standard deviation per axis, rad (P0 of q_err is (std/2)^2)."""
     init_gyro_bias_std: float = 0.01
