@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt  # noqa: F401
-from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, quat_to_rows, release_direction, released_var as _released_var
+from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, quat_to_rows, release_direction
+from estimators.common import released_var as _released_var
 from quadsitl.frames import GRAVITY, IDENTITY_Q, mag_field_ned
 
 Q = slice(0, 4)
@@ -410,8 +411,9 @@ class FerrareseFilter:
     def release_vertical_gyro_bias(self, std_rad_s: float | None = None) -> None:
         """Forget what the filter has learnt about the gyro bias about body z (its heading rate
         on a multirotor): that component's variance raised to (std_rad_s)^2, at most the start
-        variance (None: the start variance; nothing changes when that is not above what it is), uncorrelated with the
-        rest, the estimate kept (the same rule as Suh's; docs/kalman_attitude.md 1.11)."""
+        variance (None: the start variance; nothing changes when that is not above what it is),
+        uncorrelated with the rest, the estimate kept (the same rule as Suh's;
+        docs/kalman_attitude.md 1.11)."""
         var = _released_var(self._P[6, 6], self._P0[6, 6], std_rad_s, NOISE_SCALE)
         if var is not None:
             self._P = release_direction(self._P, slice(4, 7), (0.0, 0.0, 1.0), var)

@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, finite_sample  # noqa: F401
-from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, release_direction, released_var as _released_var, yaw_turned
+from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, release_direction, yaw_turned
+from estimators.common import released_var as _released_var
 from estimators.triad import DegenerateObservation, triad_dcm
 from quadsitl.frames import G_N, GRAVITY, IDENTITY_Q, dcm_to_quat, mag_field_ned
 
@@ -451,8 +452,8 @@ class SuhFilter:
         """Forget what the filter has learnt about the gyro bias about body z, the sensor axis
         nearest the earth's vertical on a multirotor (its heading rate): that component's
         variance raised to (std_rad_s)^2, at most the start variance (None: the start variance;
-        nothing changes when that is not above what it is), uncorrelated with the rest, the estimate kept. The core
-        calls it (where ``release_bias_on_realign``) with the heading re-alignment when the
+        nothing changes when that is not above what it is), uncorrelated with the rest, the
+        estimate kept. The core calls it (where ``release_bias_on_realign``) with the heading re-alignment when the
         in-flight magnetometer calibration starts: the raw field the filter fused until then
         taught it a wrong heading (turned away) and a wrong heading rate. Body z and not the
         exact vertical: releasing along a vertical tilted by a few degrees puts that fraction
