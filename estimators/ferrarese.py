@@ -86,6 +86,17 @@ class FerrareseParams:
     (``R = r I4 + (r_yaw - r) t t'``, ``t`` the heading tangent of the prediction): the heading
     comes from the compass, whose error is not the vehicle's acceleration that sets ``meas_var``.
     ``None``: ``meas_var``, the thesis's ``R = r I4`` (docs/kalman_attitude.md 2.8)."""
+    accel_norm_std: float | None = None
+    """m/s^2; given: the TRIAD's variance grows with the specific force's departure from g,
+    ``r (1 + (d / accel_norm_std)^2)``, ``d = | |f| - g |`` (the accelerometer as a gravity
+    reference is only as good as its norm says; docs/kalman_attitude.md 2.9). ``None``: the
+    thesis's constant ``R = r I4``. Not applied while the GPS-implied gravity replaces the
+    accelerometer's (``use_gps_accel`` with ``gps_accel_average``)."""
+    bias_learn_max_rate: float | None = None
+    """rad/s; given: above this bias-corrected spin rate the gyro-bias states are not corrected
+    (their gain rows zeroed, the Joseph covariance kept exact; ArduPilot's DCM stops its
+    integrator above 20 deg/s for the same reason: a fast-turning attitude error is not a bias).
+    ``None``: always corrected (the thesis)."""
     accel_only_update: bool = True
     """Without a fresh magnetometer sample, fuse a tilt-only TRIAD pseudo-measurement
     (``False``: predict only)."""
@@ -144,6 +155,10 @@ class FerrareseParams:
         _positive("meas_var", self.meas_var, "(quaternion units)^2")
         if self.meas_var_yaw is not None:
             _positive("meas_var_yaw", self.meas_var_yaw, "(quaternion units)^2")
+        if self.accel_norm_std is not None:
+            _positive("accel_norm_std", self.accel_norm_std, "m/s^2")
+        if self.bias_learn_max_rate is not None:
+            _positive("bias_learn_max_rate", self.bias_learn_max_rate, "rad/s")
         _positive("init_att_std", self.init_att_std, "(quaternion units)")
         _positive("init_gyro_bias_std", self.init_gyro_bias_std, "rad/s")
         if not (isinstance(self.triad_min_sin, (int, float)) and 0.0 < self.triad_min_sin < 1.0):
@@ -363,6 +378,8 @@ class FerrareseFilter:
         self._N[7:, 7:] = self._R
         self._P = self._P0.copy()
         self._b = (0.0, 0.0, 0.0)
+        self._r_scale = 1.0  # accel_norm_std's factor on R for the current sample
+        self._freeze_bias = False  # bias_learn_max_rate exceeded on the current sample
         self._gps = AveragedGpsGravity(p.gps_timeout_s)  # gps_accel_average's state (filter frame = NED)
         self._mag_ref_norm = math.nan  # the near-zero policy's reference (common.mag_floor)
         self._mag_age_s = 0.0  # s since the last non-zero magnetometer reading
@@ -450,7 +467,11 @@ class FerrareseFilter:
             return self.q_nb
         p = self.params
         down_b = (-a[0], -a[1], -a[2])
-        accel_ok = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) >= MIN_ACCEL_NORM
+        an = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        accel_ok = an >= MIN_ACCEL_NORM
+        if p.accel_norm_std is not None:
+            u = (an - GRAVITY) / p.accel_norm_std
+            self._r_scale = 1.0 + u * u
         mag_ok = False
         self._mag_age_s += dt
         if m is not None:
@@ -482,11 +503,14 @@ class FerrareseFilter:
         # -- predict (eq. 3.27: x_bar = x + f(x) Ts, here the exact quaternion exponential) --
         b = self._b
         rate = (g[0] - b[0], g[1] - b[1], g[2] - b[2])
+        if p.bias_learn_max_rate is not None:
+            self._freeze_bias = rate[0] * rate[0] + rate[1] * rate[1] + rate[2] * rate[2] > p.bias_learn_max_rate ** 2
         gps = self._gps
         if averaged and gps.active(r, dt):
             d = gps.step(self._q, rate, a if accel_ok else None, dt, r)
             if d is not None:
                 down_b = d  # the gravity direction the GPS implies replaces the accelerometer's
+                self._r_scale = 1.0
         elif gps.age_s != math.inf:
             gps.reset()
         M = self._predict_cov(rate, dt)  # M = Phi P Phi' + Q_k, F evaluated at x_hat_{k-1}
@@ -610,7 +634,7 @@ class FerrareseFilter:
         z0, z1, z2, z3 = z
         if z0 * w + z1 * x + z2 * y + z3 * zz < 0.0:  # q and -q are one attitude: take the nearer
             z0, z1, z2, z3 = -z0, -z1, -z2, -z3
-        r = p.meas_var
+        r = p.meas_var * self._r_scale
         (a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23), (a30, a31, a32, a33) = M[:4, :4].tolist()
         a00 += r  # S = H M H' + R with H = [I4 0], R = r I4
         a11 += r
@@ -650,9 +674,9 @@ class FerrareseFilter:
             b33 = (a20 * s3 - a21 * s1 + a22 * s0) * di
         else:
             (b00, b01, b02, b03), (b10, b11, b12, b13), (b20, b21, b22, b23), (b30, b31, b32, b33) = (
-                np.linalg.inv(M[:4, :4] + self._R).tolist()
+                np.linalg.inv(M[:4, :4] + r * _I4).tolist()
             )
-        ry = p.meas_var_yaw
+        ry = p.meas_var_yaw if p.meas_var_yaw is None else p.meas_var_yaw * self._r_scale
         heading = not yaw_free and ry is not None and ry != r
         if yaw_free or heading:
             # R = r I + s t t' (Sherman-Morrison): S^-1 = S0^-1 - g g' s / (1 + s t'g), g = S0^-1 t.
@@ -672,6 +696,8 @@ class FerrareseFilter:
             b30, b31, b32, b33 = b30 - g3 * h0, b31 - g3 * h1, b32 - g3 * h2, b33 - g3 * h3
         Si = np.array((b00, b01, b02, b03, b10, b11, b12, b13, b20, b21, b22, b23, b30, b31, b32, b33)).reshape(4, 4)
         K = M[:, :4] @ Si  # eq. 3.27
+        if self._freeze_bias:
+            K[4:] = 0.0
         dx = (K @ [z0 - w, z1 - x, z2 - y, z3 - zz]).tolist()
         # normalisation q -> q/|q| after the update, Jacobian J = blockdiag((I - u u')/|q|, I);
         # Joseph form carried through it: P = J [(I - K H) M (I - K H)' + K R K'] J'
@@ -694,8 +720,10 @@ class FerrareseFilter:
         N[:7, :7] = M
         if heading:
             tv = np.array((t0, t1, t2, t3))
-            N[7:, 7:] = self._R + (ry - r) * np.outer(tv, tv)
-        elif self.params.meas_var_yaw is not None:
+            N[7:, 7:] = r * _I4 + (ry - r) * np.outer(tv, tv)
+        elif self.params.meas_var_yaw is not None or self._r_scale != 1.0:
+            N[7:, 7:] = r * _I4
+        elif N[7, 7] != r:
             N[7:, 7:] = self._R
         P = W @ N @ W.T
         P += P.T
