@@ -25,6 +25,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import numpy as np
 
 from quadsitl.estimation import CoreConfig, EstimatorCore
@@ -245,6 +247,16 @@ def mean_dicts(dicts: list) -> dict:
         return {k: mean_dicts([d[k] for d in dicts]) for k in first}
     vals = [d for d in dicts if d is not None]
     return float(np.mean(vals)) if vals else None
+
+
+def se_dicts(dicts: list) -> dict:
+    """Element-wise standard error of the mean (sample std with ``ddof=1`` over sqrt(n)) of
+    equally shaped nested dicts of floats; ``None`` with fewer than two values."""
+    first = dicts[0]
+    if isinstance(first, dict):
+        return {k: se_dicts([d[k] for d in dicts]) for k in first}
+    vals = [d for d in dicts if d is not None]
+    return float(np.std(vals, ddof=1) / math.sqrt(len(vals))) if len(vals) >= 2 else None
 
 
 def gps_sigma_m(scenario) -> np.ndarray:

@@ -153,6 +153,38 @@ def test_report_json_shape():
         assert all(set(th["attitude_rmse_deg"][sc][f]) == set(rows[f]) for f in rows)
     assert set(th["position_rmse_m"]["thesis"]) == set(doc["position_rmse_m"]["thesis"])
     assert th["attitude_rmse_deg"]["thesis"]["ferrarese"]["yaw"] == 2.338  # THESIS.md table 3.2
+    # one seed has no scatter to measure: the standard errors are there, and null
+    assert doc["attitude_rmse_deg_se"]["thesis"]["dcm"] == {"roll": None, "pitch": None, "yaw": None}
+
+
+def test_standard_errors_of_the_seed_means_and_the_miss_in_them():
+    # the standard error of a mean over seeds, against scipy.stats.sem, nested as the tables are;
+    # a miss is quoted in those units (a 0.06 miss on an SE of 0.1 is 0.6 SE), a met target not
+    from scipy.stats import sem
+
+    from quadsitl.commands.report import SCENARIOS, _targets
+    from quadsitl.evaluation import mean_dicts, se_dicts
+
+    rng = np.random.default_rng(7)
+    rows = [{"a": {"x": float(v), "y": float(w)}} for v, w in rng.normal(3.0, 0.3, (10, 2))]
+    got = se_dicts(rows)
+    assert got["a"]["x"] == pytest.approx(sem([r["a"]["x"] for r in rows]))
+    assert got["a"]["y"] == pytest.approx(sem([r["a"]["y"] for r in rows]))
+    assert se_dicts(rows[:1]) == {"a": {"x": None, "y": None}}
+    filters = ("dcm", "madgwick", "suh", "ferrarese")
+    ok = {f: {"roll": 0.1, "pitch": 0.1, "yaw": 0.1} for f in filters}
+    bias = dict(ok, madgwick={"roll": 0.1, "pitch": 0.1, "yaw": 3.23})
+    se = {sc: {f: {"roll": 0.05, "pitch": 0.05, "yaw": 0.1} for f in filters} for sc in SCENARIOS}
+    pos = {m: {"north": 1.0, "east": 1.0, "down": 1.0} for m in ("gps", "ardupilot")}
+    pos["kalman"] = {"north": 0.5, "east": 0.5, "down": 0.5}
+    summary = {"attitude_rmse_deg": {"thesis": ok, "thesis-bias10": bias}, "attitude_rmse_deg_se": se,
+               "position_rmse_m": {sc: pos for sc in SCENARIOS}}
+    lines = dict((line.split(" attitude")[0].split()[1] + "@" + line.split()[0], (met, line))
+                 for met, line in _targets(summary) if " attitude " in line)
+    met, line = lines["madgwick@thesis-bias10"]
+    assert not met and "yaw 3.230 > 3.170 (by 0.060 = 0.6 SE)" in line, line
+    assert lines["dcm@thesis"][0] and "SE" not in lines["dcm@thesis"][1]
+    assert mean_dicts(rows)["a"]["x"] == pytest.approx(np.mean([r["a"]["x"] for r in rows]))
 
 
 def test_report_filter_params_reach_every_table_but_3_1():

@@ -170,6 +170,12 @@ TARGET_TAGS = {"attitude_rmse_deg": "", "attitude_rmse_deg_gps_accel": "+gps",
                "attitude_rmse_deg_calibrated": "+cal", "attitude_rmse_deg_calibrated_gps_accel": "+cal+gps"}
 
 
+def _by_se(miss: float, se) -> str:
+    """How far a miss is in standard errors of the seed mean (the thesis's figure is taken as
+    exact): under about 2 the seeds cannot tell the mean from the target."""
+    return f" (by {miss:.3f} = {miss / se:.1f} SE)" if se else ""
+
+
 def _targets(summary: dict) -> list:
     lines = []
     for sc in SCENARIOS:
@@ -181,7 +187,9 @@ def _targets(summary: dict) -> list:
                     continue
                 got = summary[key][sc][n]
                 ref = THESIS_ATT[sc][n]
-                bad = [f"{a} {got[a]:.3f} > {ref[a]:.3f}" for a in AXES if got[a] > ref[a]]
+                se = summary.get(key + "_se", {}).get(sc, {}).get(n, {})
+                bad = [f"{a} {got[a]:.3f} > {ref[a]:.3f}" + _by_se(got[a] - ref[a], se.get(a))
+                       for a in AXES if got[a] > ref[a]]
                 lines.append((not bad, f"{sc:14s} {n + tag:19s} attitude <= thesis on every axis: "
                               + ("MET (" + ", ".join(f"{a} {got[a]:.3f}<={ref[a]:.3f}" for a in AXES) + ")"
                                  if not bad else "MISSED (" + "; ".join(bad) + ")")))
@@ -258,7 +266,7 @@ def render_text(summary: dict) -> str:
 
 
 def summarize(results: list, duration_s) -> dict:
-    from quadsitl.evaluation import mean_dicts
+    from quadsitl.evaluation import mean_dicts, se_dicts
 
     by = {}
     for r in results:
@@ -274,12 +282,14 @@ def summarize(results: list, duration_s) -> dict:
         if summary["compass_cal"]["enabled"]:
             summary["compass_cal"]["per_seed"][sc] = [{"seed": r["seed"], **r["compass_cal"]} for r in rs
                                                       if "compass_cal" in r]
-        summary["attitude_rmse_deg"][sc] = mean_dicts([r["attitude"] for r in rs])
-        summary["attitude_rmse_deg_gps_accel"][sc] = mean_dicts([r["attitude_gps_accel"] for r in rs])
+        for k, key in (("attitude", "attitude_rmse_deg"), ("attitude_gps_accel", "attitude_rmse_deg_gps_accel")):
+            summary[key][sc] = mean_dicts([r[k] for r in rs])
+            summary.setdefault(key + "_se", {})[sc] = se_dicts([r[k] for r in rs])
         if all(r.get("calibrated") for r in rs):
             for k in ("attitude_calibrated", "attitude_calibrated_gps_accel"):
-                summary.setdefault(f"{k.replace('attitude', 'attitude_rmse_deg')}", {})[sc] = mean_dicts(
-                    [r[k] for r in rs])
+                key = k.replace("attitude", "attitude_rmse_deg")
+                summary.setdefault(key, {})[sc] = mean_dicts([r[k] for r in rs])
+                summary.setdefault(key + "_se", {})[sc] = se_dicts([r[k] for r in rs])
         summary["position_rmse_m"][sc] = mean_dicts([r["position"] for r in rs])
         summary["velocity_rmse_mps"][sc] = mean_dicts([r["velocity"] for r in rs])
         if sc == "thesis":
@@ -474,6 +484,7 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
         keys = ("attitude_rmse_deg", "attitude_rmse_deg_gps_accel", "attitude_rmse_deg_calibrated",
                 "attitude_rmse_deg_calibrated_gps_accel", "suh_table_3_1", "position_rmse_m",
                 "velocity_rmse_mps", "seeds", "duration_s", "compass_cal", "gyro_cal_s", "filter_params")
+        keys += tuple(k + "_se" for k in keys[:4])  # standard errors of the seed means (None: 1 seed)
         doc = {k: summary[k] for k in keys if k in summary}
         doc["targets"] = [{"met": ok, "what": line} for ok, line in _targets(summary)]
         doc["thesis"] = {"attitude_rmse_deg": THESIS_ATT, "suh_table_3_1": THESIS_SUH,
