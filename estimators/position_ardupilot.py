@@ -15,14 +15,15 @@ through three integrators with gains from one time constant tc:
 
 Vertically the measurement is the barometric altitude of eq. 3.35, ``h = ln(p_ground/p) T R/g``
 with p_ground and T captured on the ground at start; the GPS altitude is not used. The
-differences from the original (no sensor-delay history buffers, corrections held in NED rather
-than the yaw-rotated body frame, the glitch test against the filter's own estimate) are listed
-in docs/position_and_calibration.md.
+differences from the original (a history buffer for the GPS delay only, ``gps_delay_s``, 0 by
+default; corrections held in NED rather than the yaw-rotated body frame; the glitch test
+against the filter's own estimate) are listed in docs/position_and_calibration.md.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,9 @@ from estimators.position import (FuseResult, nonneg, positive, LocalOrigin, Posi
                                  check_baro, check_fix, no_fix_result, run_batch, temperature_ok)
 from quadsitl.frames import T0_K
 from quadsitl.samples import BaroSample, GpsFix
+
+MAX_GPS_DELAY_S = 2.0
+"""s, the largest ``gps_delay_s`` accepted (as estimators.position_kalman)."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,10 @@ class Params:
     during them (ArduPilot discarded its first 10 reads the same way)."""
     baro_max_gap_s: float = 0.5
     """A baro sample more than this after the previous one is discarded, s (ArduPilot: 0.5)."""
+    gps_delay_s: float = 0.0
+    """Age of a fix when it arrives, s: the held error is the fix minus the horizontal
+    estimate of that long ago, from a history of the estimate (AP_InertialNav's
+    _hist_position_estimate buffers, 0.4 s there). 0: minus the estimate at arrival."""
 
     def __post_init__(self):
         nonneg("time_constant_xy_s", self.time_constant_xy_s, "s")
@@ -69,6 +77,8 @@ class Params:
         positive("glitch_radius_m", self.glitch_radius_m, "m")
         nonneg("glitch_accel_max_m_s2", self.glitch_accel_max_m_s2, "m/s^2")
         positive("baro_max_gap_s", self.baro_max_gap_s, "s")
+        if not (math.isfinite(self.gps_delay_s) and 0.0 <= self.gps_delay_s <= MAX_GPS_DELAY_S):
+            raise ValueError(f"gps_delay_s must be in [0, {MAX_GPS_DELAY_S:g}] s, got {self.gps_delay_s!r}")
         for name in ("max_gps_rejects", "baro_ground_samples"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
@@ -127,6 +137,7 @@ class PositionArduPilot(PositionFilterState):
         self._p_ground_pa = math.nan
         self._t_ground_k = math.nan
         self._baro_t_prev = None
+        self._hist = deque() if pr.gps_delay_s > 0.0 else None  # (t, north, east) after each predict
         self.counters = {
             "nonfinite": 0,
             "gps_no_fix": 0,
@@ -192,11 +203,30 @@ class PositionArduPilot(PositionFilterState):
             dv = (a[i] + acc[i]) * dt
             base[i] += (v[i] + 0.5 * dv) * dt
             v[i] += dv
+        h = self._hist
+        if h is not None and first == 0:
+            h.append((self._t_s, base[0] + corr[0], base[1] + corr[1], dt))
+            while h[0][0] < self._t_s - self.params.gps_delay_s - 0.5:
+                h.popleft()
+
+    def _p_xy_at_epoch(self) -> tuple:
+        """The horizontal estimate ``gps_delay_s`` ago (the nearest recorded step, the oldest
+        when the history is shorter; the current one without a delay)."""
+        h = self._hist
+        if not h:
+            return self._base[0] + self._corr[0], self._base[1] + self._corr[1]
+        te = self._t_s - self.params.gps_delay_s
+        for t, n, e, dt in h:
+            if t + 0.5 * dt >= te:
+                return n, e
+        return h[-1][1], h[-1][2]
 
     # ----------------------------------------------------------------------------- GPS
     def _set_xy(self, p_xy, v_xy) -> None:
         """Set the horizontal state; a NaN velocity component (not measured) keeps the
         estimate's (0 before the origin: the horizontal channels have not run)."""
+        if self._hist is not None:
+            self._hist.clear()  # the estimate before a reset is not this state's past
         for i in range(2):
             self._base[i] = float(p_xy[i])
             self._corr[i] = 0.0
@@ -221,7 +251,7 @@ class PositionArduPilot(PositionFilterState):
             self._t_gps_s = self._t_s
             return FuseResult(True, "init", np.zeros(2), np.full(2, np.nan), 0.0)
         z = self._origin.to_ned(fix.lat_deg, fix.lon_deg, fix.alt_m)
-        p = self.p_n
+        p = self._p_xy_at_epoch()
         innov = np.array([z[0] - p[0], z[1] - p[1]])
         since = self.time_since_gps_s
         if self.dead_reckoning:

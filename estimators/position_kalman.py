@@ -16,12 +16,14 @@ altitude rate as a ``v_down`` measurement. A, Q (white-acceleration model, one s
 q), H and R are all separable by axis, so the covariance stays block-diagonal by axis and the
 filter is run exactly as three independent 2-state filters (north, east, down); the
 derivation and the equivalence to the 6x6 form are in docs/position_and_calibration.md and
-tested against a dense 6x6 textbook filter.
+tested against a dense 6x6 textbook filter. With ``gps_delay_s`` a fix is fused at its epoch
+and the steps since are replayed (docs/position_and_calibration.md, "GPS latency").
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +37,11 @@ from quadsitl.samples import BaroSample, GpsFix
 
 P_N = slice(0, 3)
 V_N = slice(3, 6)
+
+MAX_GPS_DELAY_S = 2.0
+"""s, the largest ``gps_delay_s`` accepted (the simulator's largest latency)."""
+HISTORY_MARGIN_S = 0.5
+"""s kept in the history beyond ``gps_delay_s``, for a fix that arrives late."""
 
 
 @dataclass(frozen=True)
@@ -76,6 +83,11 @@ class Params:
     """The baro rate is fused only after the low-pass has run this many time constants."""
     baro_max_gap_s: float = 0.5
     """A gap between baro samples outside (0, this] s restarts the differentiator."""
+    gps_delay_s: float = 0.0
+    """Age of a fix when it arrives, s (ArduPilot's GPS_DELAY_MS): each fix is fused against
+    the state of ``gps_delay_s`` earlier, kept in a history of this filter's own steps, and
+    the steps since are replayed on the corrected state (exact for this linear filter;
+    docs/position_and_calibration.md, "GPS latency"). 0: fused at arrival, no history kept."""
 
     def __post_init__(self):
         positive("accel_noise_psd", self.accel_noise_psd, "m^2/s^3")
@@ -89,6 +101,8 @@ class Params:
         positive("baro_max_gap_s", self.baro_max_gap_s, "s")
         if not (math.isfinite(self.baro_warmup_tau) and self.baro_warmup_tau >= 0.0):
             raise ValueError(f"baro_warmup_tau must be a finite number >= 0, got {self.baro_warmup_tau!r}")
+        if not (math.isfinite(self.gps_delay_s) and 0.0 <= self.gps_delay_s <= MAX_GPS_DELAY_S):
+            raise ValueError(f"gps_delay_s must be in [0, {MAX_GPS_DELAY_S:g}] s, got {self.gps_delay_s!r}")
         if not (0.0 < self.gate_probability < 1.0):
             raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability!r}")
         if not (isinstance(self.max_gps_rejects, int) and self.max_gps_rejects >= 1):
@@ -226,6 +240,9 @@ class PositionKalman(PositionFilterState):
         self._t_gps_s = -math.inf
         self._rejects = 0
         self._baro = _BaroRate(pr.baro_rate_tau_s, pr.baro_max_gap_s)
+        # gps_delay_s > 0: [time before the step, axis state before it, step] per predict, baro
+        # fusion and delayed GPS fusion since gps_delay_s (plus a margin) ago
+        self._hist = deque() if pr.gps_delay_s > 0.0 else None
         self.counters = {
             "nonfinite": 0,
             "uninitialized": 0,
@@ -237,6 +254,7 @@ class PositionKalman(PositionFilterState):
             "baro_nonfinite": 0,
             "baro_gap": 0,
             "baro_rejected": 0,
+            "gps_delay_short": 0,
         }
 
     # ----------------------------------------------------------------------------- properties
@@ -281,6 +299,11 @@ class PositionKalman(PositionFilterState):
         if self._origin is None:
             self.counters["uninitialized"] += 1
             return
+        if self._hist is not None:
+            self._record(self._t_s - dt, ("p", a, dt))
+        self._predict(a, dt)
+
+    def _predict(self, a, dt: float) -> None:
         q = self.params.accel_noise_psd
         p, v, P00, P01, P11 = self._p, self._v, self._P00, self._P01, self._P11
         q00 = q * dt * dt * dt / 3.0
@@ -341,25 +364,59 @@ class PositionKalman(PositionFilterState):
             z[missing, 1] = [self._v[i] if self._t_gps_s != -math.inf else 0.0 for i in np.flatnonzero(missing)]
             R[missing, 1, 1] = UNMEASURED_VAR
         if self._t_gps_s == -math.inf:
-            self._set_from_gps(z, R)
+            self._set_from_gps(z, R)  # at arrival, delay or not: the next fixes correct it
             return FuseResult(True, "init", np.zeros(6), np.concatenate([R[:, 0, 0], R[:, 1, 1]]), 0.0)
-        x = np.column_stack([self._p, self._v])
-        P = np.empty((3, 2, 2))
-        P[:, 0, 0] = self._P00
-        P[:, 0, 1] = P[:, 1, 0] = self._P01
-        P[:, 1, 1] = self._P11
+        h = self._hist
+        if h is not None:
+            live = self._snapshot()
+            j = self._epoch_index()
+            if j < len(h):
+                self._restore(h[j][1])  # the state at the fix's epoch
+            if missing.any():
+                z[missing, 1] = [self._v[i] for i in np.flatnonzero(missing)]
+        x, P = self._stacked()
         nu, S, S_inv, nis = gps_innovation(x, P, z, R)
         innov = np.concatenate([nu[:, 0], nu[:, 1]])
         innov_var = np.concatenate([S[:, 0, 0], S[:, 1, 1]])
         ratio = nis / self._chi2_gps
         if not ratio <= 1.0:
+            if h is not None:
+                self._restore(live)
             self.counters["gps_rejected"] += 1
             self._rejects += 1
             if self._rejects >= self.params.max_gps_rejects:
                 self.counters["gps_reset"] += 1
                 self._set_from_gps(z, R)
+                if h is not None:
+                    h.clear()  # the steps before a reset are not this state's past
                 return FuseResult(True, "reset", innov, innov_var, ratio)
             return FuseResult(False, "gate", innov, innov_var, ratio)
+        if h is None:
+            self._gps_correct(z, R)
+        else:
+            # fused at the epoch, kept in the history (a later fix with an earlier epoch replays
+            # it), then every step since replayed on the corrected state
+            h.insert(j, [h[j][0] if j < len(h) else self._t_s, self._snapshot(), ("g", z, R)])
+            for k in range(j, len(h)):
+                rec = h[k]
+                rec[1] = self._snapshot()
+                self._apply(rec[2])
+        self._t_gps_s = self._t_s
+        self._rejects = 0
+        return FuseResult(True, "fused", innov, innov_var, ratio)
+
+    def _stacked(self) -> tuple:
+        x = np.column_stack([self._p, self._v])
+        P = np.empty((3, 2, 2))
+        P[:, 0, 0] = self._P00
+        P[:, 0, 1] = P[:, 1, 0] = self._P01
+        P[:, 1, 1] = self._P11
+        return x, P
+
+    def _gps_correct(self, z, R) -> None:
+        """The H = I update of the current state with fix ``z`` (3, 2) and noise ``R``."""
+        x, P = self._stacked()
+        nu, _, S_inv, _ = gps_innovation(x, P, z, R)
         x, P = gps_update(x, P, nu, S_inv, R)
         for i in range(3):
             self._p[i] = float(x[i, 0])
@@ -367,9 +424,6 @@ class PositionKalman(PositionFilterState):
             self._P00[i] = float(P[i, 0, 0])
             self._P01[i] = float(P[i, 0, 1])
             self._P11[i] = float(P[i, 1, 1])
-        self._t_gps_s = self._t_s
-        self._rejects = 0
-        return FuseResult(True, "fused", innov, innov_var, ratio)
 
     # ----------------------------------------------------------------------------- baro
     def baro_rate_variance(self, dt: float, alpha: float) -> float:
@@ -406,9 +460,54 @@ class PositionKalman(PositionFilterState):
         if not ratio <= 1.0:
             self.counters["baro_rejected"] += 1
             return FuseResult(False, "gate", np.array([nu]), np.array([s]), ratio)
+        if self._hist is not None:
+            self._record(self._t_s, ("b", z, r))
+        self._fuse_baro_rate(z, r)
+        return FuseResult(True, "fused", np.array([nu]), np.array([s]), ratio)
+
+    def _fuse_baro_rate(self, z: float, r: float) -> None:
         axis, _ = fuse_velocity_axis(self._p[2], self._v[2], self._P00[2], self._P01[2], self._P11[2], z, r)
         self._p[2], self._v[2], self._P00[2], self._P01[2], self._P11[2] = axis
-        return FuseResult(True, "fused", np.array([nu]), np.array([s]), ratio)
+
+    # ----------------------------------------------------------------------------- GPS delay
+    def _snapshot(self) -> tuple:
+        return (self._p[:], self._v[:], self._P00[:], self._P01[:], self._P11[:])
+
+    def _restore(self, snap: tuple) -> None:
+        self._p, self._v, self._P00, self._P01, self._P11 = (list(c) for c in snap)
+
+    def _record(self, t_before: float, step: tuple) -> None:
+        h = self._hist
+        h.append([t_before, self._snapshot(), step])
+        keep = t_before - self.params.gps_delay_s - HISTORY_MARGIN_S
+        while h[0][0] < keep:
+            h.popleft()
+
+    def _apply(self, step: tuple) -> None:
+        kind = step[0]
+        if kind == "p":
+            self._predict(step[1], step[2])
+        elif kind == "b":
+            self._fuse_baro_rate(step[1], step[2])
+        else:
+            self._gps_correct(step[1], step[2])
+
+    def _epoch_index(self) -> int:
+        """Index of the first recorded step at or after the fix's epoch ``t - gps_delay_s`` (the
+        state before it is the state at the epoch, to half a step). When the history does not
+        reach back that far (the first seconds after the first fix) the oldest state is used,
+        counted as ``gps_delay_short``."""
+        h = self._hist
+        te = self._t_s - self.params.gps_delay_s
+        for j, (t0, _, step) in enumerate(h):
+            # a predict step straddles its interval: the state before it is nearest the epoch up
+            # to half its dt; a measurement step sits at its time (1e-9 s absorbs the sum of dts)
+            half = 0.5 * step[2] if step[0] == "p" else 1e-9
+            if t0 + half >= te:
+                if j == 0 and t0 - half > te:
+                    self.counters["gps_delay_short"] += 1
+                return j
+        return len(h)  # the epoch is within half a step of now
 
 
 def batch(params: Params | None, a_n, dt, gps=None, baro=None) -> tuple[np.ndarray, np.ndarray]:

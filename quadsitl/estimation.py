@@ -119,6 +119,16 @@ def params_with_gps_accel(params: dict, names, on: bool = True) -> dict:
     return out
 
 
+def params_with_gps_delay(params: dict, position: str, delay_s: float) -> dict:
+    """``params`` with the position filter ``position`` told that fixes arrive ``delay_s`` old
+    (``gps_delay_s``; its defaults where it has no entry); unchanged for 0."""
+    out = dict(params)
+    if delay_s:
+        cls = POSITION_FILTERS[position][0]
+        out[position] = dataclasses.replace(out.get(position, cls()), gps_delay_s=float(delay_s))
+    return out
+
+
 def _feed(f, inputs) -> None:
     """One frame into filter ``f``: the GPS acceleration held between fixes, or only on the
     frame of a new fix for a filter that keys on its arrival (``accel_ref_on_fix``)."""

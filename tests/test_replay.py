@@ -30,14 +30,15 @@ def _frame_packets(mav, fr, t_us):
     return pk
 
 
-def write_hil_tlog(path, duration_s=3.0, cfg=CFG, resend_every=200):
+def write_hil_tlog(path, duration_s=3.0, cfg=CFG, resend_every=200, scenario=None):
     """A tlog as ``quadsitl sim`` + ``quadsitl estimate`` write it: frame packets from (1, 51), then
     the live node's answers (its core run once per frame) from components 1, 201..204, 211/212.
-    Every ``resend_every``-th frame is written twice (a resend after a loss)."""
+    Every ``resend_every``-th frame is written twice (a resend after a loss). ``scenario``: the
+    thesis preset when None."""
     from sitl.scenario import load_scenario
     from sitl.simulation import Simulation
 
-    sim = Simulation(load_scenario("thesis").replace(duration_s=duration_s))
+    sim = Simulation((scenario or load_scenario("thesis")).replace(duration_s=duration_s))
     core = EstimatorCore(cfg)
     sim_mav = make_mav(1, 51)
     mavs = {c: make_mav(1, c) for c in (1, 201, 202, 203, 204, 211, 212)}

@@ -63,6 +63,11 @@ def core_options(f):
     f = click.option("--declination", default="auto", show_default=True,
                      help="Magnetic declination, degrees east of true north, or 'auto' = IGRF at the first "
                           "GPS fix (2.5 deg until then).")(f)
+    f = click.option("--gps-delay", "gps_delay_s", type=click.FloatRange(0.0, 2.0), default=0.0, show_default=True,
+                     help="Age of each GPS fix when it arrives, s (ArduPilot's GPS_DELAY_MS): the position "
+                          "filter fuses it against its state of that long ago (the Kalman filter replays "
+                          "the steps since). Set it to the receiver's latency, e.g. the simulator's "
+                          "[sensors.gps] latency_s. 0 = fused at arrival.")(f)
     f = click.option("--position", type=click.Choice(["kalman", "ardupilot"]), default="kalman", show_default=True,
                      help="Position filter: the thesis's 6-state Kalman filter or ArduPilot-style dead reckoning.")(f)
     f = click.option("--attitude", default="dcm,madgwick,suh,ferrarese", show_default=True, help=ATTITUDE_HELP)(f)
@@ -85,11 +90,13 @@ def load_params(files) -> dict:
 
 
 def build_core_config(attitude: str, position: str, declination: str, gps_accel: bool, params_files=(),
-                      tuning: str = "flight", gyro_cal_s: float = 0.0, compass_offsets=None):
-    from quadsitl.estimation import FLIGHT_PARAMS, CoreConfig
+                      tuning: str = "flight", gyro_cal_s: float = 0.0, compass_offsets=None,
+                      gps_delay_s: float = 0.0):
+    from quadsitl.estimation import FLIGHT_PARAMS, CoreConfig, params_with_gps_delay
 
     params = dict(FLIGHT_PARAMS) if tuning == "flight" else {}
     params.update(load_params(params_files))
+    params = params_with_gps_delay(params, position, gps_delay_s)  # position: a click.Choice of the filters
     offsets = None
     if compass_offsets is not None:
         from quadsitl.compass_cal import read_offsets_toml
@@ -138,7 +145,7 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
 @click.option("--idle-exit", type=float, default=None,
               help="Exit after this many wall-clock seconds without a frame (default: run until stopped).")
 def command(listen, attitude, position, declination, gps_accel, params_files, tuning, gyro_cal_s, compass_offsets,
-            tlog_path, gcs, signing_key, gps_serial, baud, idle_exit):
+            gps_delay_s, tlog_path, gcs, signing_key, gps_serial, baud, idle_exit):
     """Run the thesis filters on HIL_SENSOR / HIL_GPS and answer every frame.
 
     The answer (primary ATTITUDE_QUATERNION + ATTITUDE + LOCAL_POSITION_NED, component 1) is the
@@ -150,7 +157,7 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
     from quadsitl.nodes.estimate_node import EstimateNode
 
     cfg = build_core_config(attitude, position, declination, gps_accel, params_files, tuning, gyro_cal_s,
-                            compass_offsets)
+                            compass_offsets, gps_delay_s)
     try:
         ep = parse_endpoint("udpin:" + listen[4:] if listen.startswith("udp:") else listen)
         link = UdpLink(ep)

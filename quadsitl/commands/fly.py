@@ -25,7 +25,7 @@ def free_udp_port() -> int:
 
 def start_estimator(port: int, attitude: str, position: str, declination: str, gps_accel: bool,
                     extra=(), timeout_s: float = 20.0, gcs=(), params_files=(), tuning="flight",
-                    gyro_cal_s: float = 0.0, compass_offsets=None) -> subprocess.Popen:
+                    gyro_cal_s: float = 0.0, compass_offsets=None, gps_delay_s: float = 0.0) -> subprocess.Popen:
     """Start ``quadsitl estimate`` as a subprocess on ``port``; returns once it listens."""
     cmd = [sys.executable, "-m", "quadsitl.cli", "estimate", "--listen", f"udp:127.0.0.1:{port}",
            "--attitude", attitude, "--position", position, "--declination", declination,
@@ -34,7 +34,7 @@ def start_estimator(port: int, attitude: str, position: str, declination: str, g
         cmd += ["--gcs", g]
     for p in params_files:
         cmd += ["--params", str(p)]
-    cmd += ["--tuning", tuning, "--gyro-cal", repr(float(gyro_cal_s))]
+    cmd += ["--tuning", tuning, "--gyro-cal", repr(float(gyro_cal_s)), "--gps-delay", repr(float(gps_delay_s))]
     if compass_offsets is not None:
         cmd += ["--compass-offsets", str(compass_offsets)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -113,7 +113,7 @@ def apply_placement(placement: str, est_pid: int) -> None:
 
 def fly_once(sc, attitude, position, declination, gps_accel, control_source, speed, tlog_path, progress,
              wait_s=10.0, placement="none", gcs=(), gps_source="hil", params_files=(), tuning="flight",
-             gyro_cal_s=0.0, compass_offsets=None):
+             gyro_cal_s=0.0, compass_offsets=None, gps_delay_s=0.0):
     from protocol.tlog import TlogWriter
     from protocol.transport import UdpLink
     from quadsitl.nodes.sim_node import SimNode
@@ -128,7 +128,7 @@ def fly_once(sc, attitude, position, declination, gps_accel, control_source, spe
         extra = ("--gps-serial", device, "--baud", "4800")
     proc = start_estimator(port, attitude, position, declination, gps_accel, gcs=gcs, extra=extra,
                            params_files=params_files, tuning=tuning, gyro_cal_s=gyro_cal_s,
-                           compass_offsets=compass_offsets)
+                           compass_offsets=compass_offsets, gps_delay_s=gps_delay_s)
     saved = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     apply_placement(placement, proc.pid)
     tlog = TlogWriter(tlog_path) if tlog_path else None
@@ -189,7 +189,7 @@ def format_table(m: dict, title: str) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print the results as JSON.")
 @click.option("--quiet", is_flag=True, help="No progress line on stderr.")
 def command(scenario_name, attitude, position, declination, gps_accel, params_files, tuning, gyro_cal_s,
-            compass_offsets, control_source, speed, duration, seed,
+            compass_offsets, gps_delay_s, control_source, speed, duration, seed,
             tlog_path, each_primary, gcs, gps_source, placement, as_json, quiet):
     """Fly a scenario with the estimator in the loop and score the filters.
 
@@ -202,7 +202,7 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
 
     sc = _load_scenario(scenario_name, duration, seed)
     cfg = build_core_config(attitude, position, declination, gps_accel, params_files, tuning, gyro_cal_s,
-                            compass_offsets)
+                            compass_offsets, gps_delay_s)
     names = list(cfg.attitude)
     runs = [names] + ([names[i:] + names[:i] for i in range(1, len(names))] if each_primary else [])
     results = []
@@ -212,7 +212,8 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
             sim, node, stats = fly_once(sc, ",".join(order), position, declination, gps_accel, control_source,
                                         speed, tlog_path if i == 0 else None, progress, placement=placement, gcs=gcs,
                                         gps_source=gps_source, params_files=params_files, tuning=tuning,
-                                        gyro_cal_s=gyro_cal_s, compass_offsets=compass_offsets)
+                                        gyro_cal_s=gyro_cal_s, compass_offsets=compass_offsets,
+                                        gps_delay_s=gps_delay_s)
             # the flight itself: from the first frame to the last (not the estimator start-up)
             m = flight_metrics(sim, node.answers, order, stats.wall_time_s)
             m["primary"] = order[0]

@@ -44,10 +44,13 @@ def _fmt(x: float) -> str:
                    "`estimate --gyro-cal` (closes when the vehicle moves; 0 = none).")
 @click.option("--compass-offsets", "compass_offsets", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Pre-flight compass calibration file, as `estimate --compass-offsets`.")
+@click.option("--gps-delay", "gps_delay_s", type=click.FloatRange(0.0, 2.0), default=0.0, show_default=True,
+              help="Age of each GPS fix when it arrives, s, as `estimate --gps-delay` (give the live run's "
+                   "value for the bit-for-bit check).")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, params_files, tuning, gps_accel,
-            gyro_cal_s, compass_offsets, as_json, quiet):
+            gyro_cal_s, compass_offsets, gps_delay_s, as_json, quiet):
     """Replay FILE (our own .tlog, an ArduPilot .tlog or a DataFlash .bin) through the estimators.
 
     Our tlogs: RMSE against the recorded truth and a float32 bit-for-bit check against the
@@ -72,6 +75,9 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
             from quadsitl.estimation import params_with_gps_accel
 
             params = params_with_gps_accel(params, _names(attitude))
+        from quadsitl.estimation import params_with_gps_delay
+
+        params = params_with_gps_delay(params, position, gps_delay_s)
         cfg = CoreConfig(attitude=_names(attitude), position=position, declination_deg=declination_deg,
                          params=params, gps_accel=gps_accel, rest_calibration_s=gyro_cal_s, mag_offsets_t=offsets)
     except ValueError as exc:

@@ -6,12 +6,16 @@ std ``sigma``, drawn from the stationary law at the first epoch) plus a white pa
 error is white. Before ``ttff_s`` and inside blackout windows the receiver outputs a no-fix
 solution (``fix_type`` 1, position/velocity NaN). The correlated state keeps evolving through
 no-fix epochs. ``eph_m``/``epv_m`` are the configured per-axis 1-sigma horizontal/vertical
-position errors. docs/sensors.md explains the figures.
+position errors. With ``latency_s`` > 0 a fix delivered at t describes the truth at
+t - latency_s (linear interpolation between the frames seen), as a receiver's solution is
+output after its measurement epoch; its ``utc_s`` is the epoch's. docs/sensors.md explains
+the figures.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +32,9 @@ FIX_3D = 3
 NO_FIX_HDOP = 99.99
 """HDOP reported without a fix (the NMEA convention for "unknown")."""
 SECONDS_PER_DAY = 86400.0
+MAX_LATENCY_S = 2.0
+"""s, the largest ``latency_s`` accepted (receivers output within a second; two solution
+periods at 1 Hz is already a broken link)."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +55,7 @@ class GpsParams:
     satellites: int = 8  # satellites used, reported with a fix
     hdop: float = 1.2  # horizontal dilution of precision reported with a fix
     utc_start_s: float = 36000.0  # s, UTC seconds of day at t_s = 0 (10:00:00)
+    latency_s: float = 0.0  # s, age of the solution when it is output (0: the thesis's ideal receiver)
 
     def __post_init__(self):
         s = object.__setattr__
@@ -63,6 +71,7 @@ class GpsParams:
         s(self, "satellites", as_int("satellites", self.satellites, 4, 64))
         s(self, "hdop", as_float("hdop", self.hdop, lo=0.5, hi=99.0))
         s(self, "utc_start_s", as_float("utc_start_s", self.utc_start_s, lo=0.0, hi=SECONDS_PER_DAY, hi_open=True))
+        s(self, "latency_s", as_float("latency_s", self.latency_s, lo=0.0, hi=MAX_LATENCY_S))
 
     @classmethod
     def from_mapping(cls, d: dict, where: str, base: GpsParams | None = None) -> GpsParams:
@@ -102,6 +111,7 @@ class Gps:
         self._vel = np.array([p.vel_sigma_h, p.vel_sigma_h, p.vel_sigma_v])
         self._gm = None
         self._t_last = None
+        self._hist = deque()  # (t, p_n, v_n) of the frames seen, latency_s > 0 only
 
     @property
     def correlated_error_n(self) -> np.ndarray | None:
@@ -113,11 +123,32 @@ class Gps:
             return False
         return not any(start <= t_s < end for start, end in self.params.blackouts)
 
+    def _truth_at(self, t_s: float, truth: TruthState) -> tuple:
+        """Position and velocity at ``t_s - latency_s``: linear interpolation between the two
+        frames around it (the oldest seen before the history is long enough)."""
+        lat = self.params.latency_s
+        p, v = np.asarray(truth.p_n, dtype=float), np.asarray(truth.v_n, dtype=float)
+        if lat == 0.0:
+            return p, v
+        h = self._hist
+        h.append((t_s, p.copy(), v.copy()))
+        te = t_s - lat
+        while len(h) > 2 and h[1][0] <= te:
+            h.popleft()
+        t0, p0, v0 = h[0]
+        if len(h) == 1 or te <= t0:
+            return p0, v0
+        t1, p1, v1 = h[1]
+        w = (te - t0) / (t1 - t0)
+        return p0 + w * (p1 - p0), v0 + w * (v1 - v0)
+
     def update(self, t_s: float, truth: TruthState) -> GpsFix | None:
         """``None`` when no epoch is due; else a 3D fix, or a no-fix GpsFix (fix_type 1)."""
-        if not self._schedule.due(t_s):
-            return None
+        due = self._schedule.due(t_s)
         t_s = float(t_s)
+        p_true, v_true = self._truth_at(t_s, truth)
+        if not due:
+            return None
         z = self._rng.standard_normal(9)  # fixed draws per epoch: streams stay aligned
         if self._gm is None:
             self._gm = self._gm_sigma * z[0:3]
@@ -125,16 +156,16 @@ class Gps:
             phi = np.exp(-(t_s - self._t_last) / self._gm_tau)
             self._gm = phi * self._gm + self._gm_sigma * np.sqrt(1.0 - phi * phi) * z[0:3]
         self._t_last = t_s
-        utc_s = (self.params.utc_start_s + t_s) % SECONDS_PER_DAY
+        utc_s = (self.params.utc_start_s + t_s - self.params.latency_s) % SECONDS_PER_DAY
         if not self.has_fix(t_s):
             nan = float("nan")
             return GpsFix(
                 t_s=t_s, fix_type=FIX_NONE, lat_deg=nan, lon_deg=nan, alt_m=nan, v_n=np.full(3, nan),
                 eph_m=nan, epv_m=nan, satellites=0, hdop=NO_FIX_HDOP, utc_s=utc_s,
             )
-        p_n = np.asarray(truth.p_n, dtype=float) + self._gm + self._white * z[3:6]
+        p_n = p_true + self._gm + self._white * z[3:6]
         lat, lon, alt = ned_to_geodetic(p_n, self.origin)
-        v_n = np.asarray(truth.v_n, dtype=float) + self._vel * z[6:9]
+        v_n = v_true + self._vel * z[6:9]
         return GpsFix(
             t_s=t_s, fix_type=FIX_3D, lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt), v_n=v_n,
             eph_m=self.params.eph_m, epv_m=self.params.epv_m, satellites=self.params.satellites,

@@ -1,0 +1,214 @@
+"""GPS latency: the simulator's receiver that outputs old solutions (``[sensors.gps]
+latency_s``) and the position filters told about it (``gps_delay_s``, ``--gps-delay``).
+docs/sensors.md "Latency", docs/position_and_calibration.md "GPS latency"."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from estimators.position_ardupilot import Params as APParams
+from estimators.position_ardupilot import PositionArduPilot
+from estimators.position_kalman import Params, PositionKalman
+from quadsitl.frames import geodetic_to_ned, isa_pressure, ned_to_geodetic
+from quadsitl.samples import BaroSample, GpsFix, TruthState
+from sitl.sensors.gps import Gps, GpsParams
+
+ORIGIN = (44.22, 12.04, 30.0)
+SEED = 20261213
+
+
+def _truth(t, a=(0.8, -0.5, 0.1)):
+    """Constant acceleration from rest at the origin: p = a t^2 / 2, v = a t."""
+    a = np.asarray(a)
+    return TruthState(t_s=t, p_n=0.5 * a * t * t, v_n=a * t, a_n=a, q_nb=np.array([1.0, 0, 0, 0]),
+                      omega_b=np.zeros(3))
+
+
+@pytest.mark.parametrize("bad", [-0.1, 2.5, math.nan])
+def test_latency_refuses_values_outside_0_to_2_s(bad):
+    with pytest.raises(ValueError, match="latency_s"):
+        GpsParams(latency_s=bad)
+
+
+def test_a_late_fix_describes_the_truth_of_its_epoch_with_the_same_errors():
+    # GIVEN the same seed with and without a 0.3 s latency, 250 Hz frames of a constantly
+    # accelerating vehicle. THEN every fix of the late receiver is the truth at t - 0.3 s plus
+    # exactly the errors the prompt receiver adds at t (the draws are per epoch, so the streams
+    # stay aligned): position to 1e-6 m (the geodetic round trip; linear interpolation between
+    # frames is off by a dt^2 / 8 = 1.6e-6 m at most, below that for the velocity's exact
+    # linearity), velocity to 1e-12 m/s; utc_s is the epoch's; the fixes come on the same frames.
+    dt = 0.004
+    out = {}
+    for lat in (0.0, 0.3):
+        gps = Gps(GpsParams(latency_s=lat), ORIGIN, np.random.default_rng(SEED))
+        fixes = []
+        for k in range(int(6 / dt) + 1):
+            t = k * dt
+            f = gps.update(t, _truth(t))
+            if f is not None:
+                fixes.append((k, t, f))
+        out[lat] = fixes
+    assert [k for k, _, _ in out[0.0]] == [k for k, _, _ in out[0.3]]
+    for (_, t, f0), (_, _, f1) in zip(out[0.0], out[0.3]):
+        p0 = geodetic_to_ned(f0.lat_deg, f0.lon_deg, f0.alt_m, ORIGIN)
+        p1 = geodetic_to_ned(f1.lat_deg, f1.lon_deg, f1.alt_m, ORIGIN)
+        te = max(t - 0.3, 0.0)  # the first epoch: the oldest frame seen
+        err0 = p0 - _truth(t).p_n
+        err1 = p1 - _truth(te).p_n
+        np.testing.assert_allclose(err1, err0, atol=1e-6)
+        np.testing.assert_allclose(f1.v_n - _truth(te).v_n, f0.v_n - _truth(t).v_n, atol=1e-12)
+        assert f1.t_s == f0.t_s == t
+        assert f1.utc_s == pytest.approx((f0.utc_s - 0.3) % 86400.0, abs=1e-9)
+
+
+# ----------------------------------------------------------------------------- filters
+
+DT = 0.01
+DELAY = 0.3
+LAG = int(round(DELAY / DT))  # 30 steps
+
+
+def _run(flt, p, v, a_meas, deliver, fix_noise, baro_every=2):
+    """Steps k = 1..N-1 as the core orders a frame: predict, then the GPS fix due, then the
+    barometer. ``deliver[k]``: the index of the epoch whose fix arrives on step k (or -1)."""
+    rng = np.random.default_rng(SEED + 1)
+    baro_noise = rng.standard_normal(len(p))
+    est = np.zeros((len(p), 6))
+    for k in range(1, len(p)):
+        flt.predict(a_meas[k - 1], DT)
+        e = deliver[k]
+        if e >= 0:
+            lat, lon, alt = ned_to_geodetic(p[e] + fix_noise[e, :3], ORIGIN)
+            flt.fuse_gps(GpsFix(t_s=k * DT, fix_type=3, lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt),
+                                v_n=v[e] + fix_noise[e, 3:], eph_m=1.5, epv_m=2.0, satellites=8, hdop=1.0,
+                                utc_s=0.0))
+        if k % baro_every == 0:
+            pr = float(isa_pressure(ORIGIN[2] - p[k, 2])) + 3.0 * baro_noise[k]
+            flt.fuse_baro(BaroSample(k * DT, pr, 288.15))
+        est[k] = np.concatenate([flt.p_n, flt.v_n])
+    return est
+
+
+def _trajectory(T=40.0, speed=5.0):
+    t = np.arange(int(round(T / DT)) + 1) * DT
+    w = 2 * math.pi / 20.0
+    p = np.column_stack([speed / w * np.sin(w * t), speed / w * (1 - np.cos(w * t)), -2.0 * np.sin(0.3 * t)])
+    v = np.column_stack([speed * np.cos(w * t), speed * np.sin(w * t), -0.6 * np.cos(0.3 * t)])
+    a = np.column_stack([-speed * w * np.sin(w * t), speed * w * np.cos(w * t), 0.18 * np.sin(0.3 * t)])
+    return t, p, v, a
+
+
+def _schedule(n, lag):
+    """Epochs every 1 s from step 100 (the first fix, at step 0, initialises both filters the
+    same way: a filter starts from its first fix at arrival, delay or not)."""
+    deliver = np.full(n, -1)
+    deliver[1] = 0
+    for e in range(100, n - lag, 100):
+        deliver[e + lag] = e
+    return deliver
+
+
+def test_kalman_fuses_a_late_fix_exactly_as_on_time():
+    # GIVEN one history of accelerometer, barometer and GPS samples. WHEN one filter gets each
+    # fix on its epoch's step and another, told gps_delay_s = 0.3, gets it 30 steps later.
+    # THEN from the late arrival on, the late filter's state and covariance equal the prompt
+    # one's (the same steps applied in the same order: to 1e-9, in practice bit for bit), and
+    # before it they differ (the late filter has not seen the fix yet).
+    t, p, v, a = _trajectory()
+    rng = np.random.default_rng(SEED)
+    a_meas = a + 0.05 * rng.standard_normal(a.shape)
+    noise = np.column_stack([1.5 * rng.standard_normal((len(t), 3)), 0.1 * rng.standard_normal((len(t), 3))])
+    prompt, late = PositionKalman(), PositionKalman(Params(gps_delay_s=DELAY))
+    deliver = _schedule(len(t), LAG)
+    on_time = np.full(len(t), -1)
+    on_time[1] = 0
+    on_time[deliver[deliver > 0]] = deliver[deliver > 0]  # the same fixes, each on its epoch's step
+    est0 = _run(prompt, p, v, a_meas, on_time, noise)
+    est1 = _run(late, p, v, a_meas, deliver, noise)
+    delivered = np.flatnonzero(deliver > 0)
+    assert len(delivered) >= 35
+    for k in delivered:
+        np.testing.assert_allclose(est1[k], est0[k], rtol=0, atol=1e-9)
+        assert np.abs(est1[k - 1] - est0[k - 1]).max() > 1e-6  # the step before it had not
+    np.testing.assert_allclose(late.covariance, prompt.covariance, rtol=1e-12, atol=1e-15)
+    assert late.counters["gps_rejected"] == prompt.counters["gps_rejected"] == 0
+
+
+@pytest.mark.parametrize("kind", ["kalman", "ardupilot"])
+def test_a_filter_told_the_delay_loses_the_lag_error(kind):
+    # GIVEN a 5 m/s circle and a receiver whose fixes are 0.3 s old (position v L = 1.5 m
+    # behind the vehicle), with 0.1 m of noise so that the lag dominates; the same fixes given
+    # on their epochs' steps are the baseline. THEN the filter told gps_delay_s = 0.3 comes
+    # within 0.1 v L of the baseline's horizontal RMSE (what it cannot have: the fix during the
+    # 0.3 s before it arrives; ArduPilot's method also applies the epoch's error from the
+    # arrival on, not exactly; measured +0.004 m Kalman, +0.07 m ArduPilot), and the filter not
+    # told is worse than the baseline by more than half of v L (it pulls towards a position
+    # v L behind at every fix; measured +1.5 m and +1.6 m).
+    t, p, v, a = _trajectory(T=60.0)
+    rng = np.random.default_rng(SEED + 2)
+    a_meas = a + 0.02 * rng.standard_normal(a.shape)
+    noise = np.column_stack([0.1 * rng.standard_normal((len(t), 3)), 0.02 * rng.standard_normal((len(t), 3))])
+    late = _schedule(len(t), LAG)
+    on_time = np.full(len(t), -1)
+    on_time[1] = 0
+    on_time[late[late > 0]] = late[late > 0]
+    rmse = {}
+    for label, told, deliver in (("baseline", 0.0, on_time), ("told", DELAY, late), ("not told", 0.0, late)):
+        flt = PositionKalman(Params(gps_delay_s=told)) if kind == "kalman" else PositionArduPilot(
+            APParams(gps_delay_s=told))
+        est = _run(flt, p, v, a_meas, deliver, noise)
+        o = flt.origin
+        p_f = geodetic_to_ned(*ned_to_geodetic(p, ORIGIN), (o.lat_deg, o.lon_deg, o.alt_m))
+        m = t > 20.0
+        rmse[label] = float(np.sqrt(np.mean(np.sum((est[m, :2] - p_f[m, :2]) ** 2, axis=1))))
+    v_lag = 5.0 * DELAY
+    assert rmse["told"] < rmse["baseline"] + 0.1 * v_lag, rmse
+    assert rmse["not told"] > rmse["baseline"] + 0.5 * v_lag, rmse
+
+
+@pytest.mark.parametrize("bad", [-0.1, 2.5, math.inf])
+def test_gps_delay_refuses_values_outside_0_to_2_s(bad):
+    with pytest.raises(ValueError, match="gps_delay_s"):
+        Params(gps_delay_s=bad)
+    with pytest.raises(ValueError, match="gps_delay_s"):
+        APParams(gps_delay_s=bad)
+
+
+def test_a_late_receiver_flight_replays_bit_for_bit_only_with_the_same_delay(tmp_path):
+    # GIVEN a 12 s thesis flight from a receiver with 0.3 s of latency, answered live by a core
+    # told --gps-delay 0.3. THEN `quadsitl replay --gps-delay 0.3` reproduces every answer, and
+    # without the delay the position filter's answers differ (and only they: attitude is
+    # untouched by the GPS in this configuration).
+    from test_replay import write_hil_tlog
+
+    from quadsitl.cli import main
+    from quadsitl.estimation import CoreConfig, params_with_gps_delay
+    from sitl.scenario import load_scenario
+
+    sc = load_scenario("thesis")
+    sc = sc.replace(sensors=dataclasses.replace(sc.sensors, gps=dataclasses.replace(sc.sensors.gps, latency_s=0.3)))
+    cfg = CoreConfig(declination_deg=2.5, params=params_with_gps_delay({}, "kalman", 0.3))
+    path = tmp_path / "late.tlog"
+    n = write_hil_tlog(path, duration_s=12.0, cfg=cfg, scenario=sc)
+    base = ["replay", str(path), "--json", "--quiet", "--declination", "2.5", "--tuning", "defaults", "--gyro-cal", "0"]
+    same = json.loads(CliRunner().invoke(main, base + ["--gps-delay", "0.3"]).stdout)
+    assert same["frames"] == n and same["answers"]["frames_differing"] == 0
+    other = json.loads(CliRunner().invoke(main, base).stdout)
+    per = other["answers"]["per_component"]
+    assert per["211:LOCAL_POSITION_NED"]["differing"] > 0
+    assert all(c["differing"] == 0 for key, c in per.items() if "ATTITUDE" in key)
+
+
+def test_cli_passes_the_delay_to_the_position_filter():
+    from quadsitl.commands.estimate import build_core_config
+
+    cfg = build_core_config("dcm", "ardupilot", "2.5", False, tuning="defaults", gps_delay_s=0.25)
+    assert cfg.params["ardupilot"].gps_delay_s == 0.25
+    cfg = build_core_config("dcm", "kalman", "2.5", False, tuning="defaults")
+    assert "kalman" not in cfg.params
