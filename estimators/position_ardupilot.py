@@ -67,7 +67,9 @@ class Params:
     gps_delay_s: float = 0.0
     """Age of a fix when it arrives, s: the held error is the fix minus the horizontal
     estimate of that long ago, from a history of the estimate (AP_InertialNav's
-    _hist_position_estimate buffers, 0.4 s there). 0: minus the estimate at arrival."""
+    _hist_position_estimate buffers, 0.4 s there), plus the position correction applied since
+    (without it the 1 Hz held-error loop counts those 0.3 s of correction twice). 0: minus the
+    estimate at arrival."""
 
     def __post_init__(self):
         nonneg("time_constant_xy_s", self.time_constant_xy_s, "s")
@@ -204,21 +206,24 @@ class PositionArduPilot(PositionFilterState):
             base[i] += (v[i] + 0.5 * dv) * dt
             v[i] += dv
         h = self._hist
-        if h is not None and first == 0:
-            h.append((self._t_s, base[0] + corr[0], base[1] + corr[1], dt))
+        if h is not None and first == 0:  # (t, north, east, dt, the position corrections then)
+            h.append((self._t_s, base[0] + corr[0], base[1] + corr[1], dt, corr[0], corr[1]))
             while h[0][0] < self._t_s - self.params.gps_delay_s - 0.5:
                 h.popleft()
 
     def _p_xy_at_epoch(self) -> tuple:
         """The horizontal estimate ``gps_delay_s`` ago (the nearest recorded step, the oldest
-        when the history is shorter; the current one without a delay)."""
+        when the history is shorter; the current one without a delay), with the position
+        corrections made since added: what the estimate of then would be with today's
+        corrections, so that the held error does not re-apply them."""
         h = self._hist
         if not h:
             return self._base[0] + self._corr[0], self._base[1] + self._corr[1]
         te = self._t_s - self.params.gps_delay_s
-        for t, n, e, dt in h:
+        c = self._corr
+        for t, n, e, dt, cn, ce in h:
             if t + 0.5 * dt >= te:
-                return n, e
+                return n + (c[0] - cn), e + (c[1] - ce)
         return h[-1][1], h[-1][2]
 
     # ----------------------------------------------------------------------------- GPS

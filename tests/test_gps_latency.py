@@ -147,7 +147,7 @@ def test_a_filter_told_the_delay_loses_the_lag_error(kind):
     # on their epochs' steps are the baseline. THEN the filter told gps_delay_s = 0.3 comes
     # within 0.1 v L of the baseline's horizontal RMSE (what it cannot have: the fix during the
     # 0.3 s before it arrives; ArduPilot's method also applies the epoch's error from the
-    # arrival on, not exactly; measured +0.004 m Kalman, +0.07 m ArduPilot), and the filter not
+    # arrival on; measured +0.004 m Kalman, +0.002 m ArduPilot), and the filter not
     # told is worse than the baseline by more than half of v L (it pulls towards a position
     # v L behind at every fix; measured +1.5 m and +1.6 m).
     t, p, v, a = _trajectory(T=60.0)
