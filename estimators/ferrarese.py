@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt  # noqa: F401
-from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, quat_to_rows, release_direction
+from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, norm3, quat_to_rows, release_direction
 from estimators.common import released_var as _released_var
 from quadsitl.frames import GRAVITY, IDENTITY_Q, mag_field_ned
 
@@ -90,8 +90,9 @@ class FerrareseParams:
     """m/s^2; given: the TRIAD's variance grows with the specific force's departure from g,
     ``r (1 + (d / accel_norm_std)^2)``, ``d = | |f| - g |`` (the accelerometer as a gravity
     reference is only as good as its norm says; docs/kalman_attitude.md 2.9). ``None``: the
-    thesis's constant ``R = r I4``. Not applied while the GPS-implied gravity replaces the
-    accelerometer's (``use_gps_accel`` with ``gps_accel_average``)."""
+    thesis's constant ``R = r I4``. With a per-sample GPS acceleration (``use_gps_accel``
+    without ``gps_accel_average``) the expected norm is ``|g_n - a_n|``; not applied while the
+    GPS-implied gravity replaces the accelerometer's (``gps_accel_average``)."""
     bias_learn_max_rate: float | None = None
     """rad/s; given: above this bias-corrected spin rate the gyro-bias states are not corrected
     (their gain rows zeroed, the Joseph covariance kept exact; ArduPilot's DCM stops its
@@ -469,9 +470,6 @@ class FerrareseFilter:
         down_b = (-a[0], -a[1], -a[2])
         an = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
         accel_ok = an >= MIN_ACCEL_NORM
-        if p.accel_norm_std is not None:
-            u = (an - GRAVITY) / p.accel_norm_std
-            self._r_scale = 1.0 + u * u
         mag_ok = False
         self._mag_age_s += dt
         if m is not None:
@@ -487,6 +485,11 @@ class FerrareseFilter:
         else:
             down_n = (-r[0] / GRAVITY, -r[1] / GRAVITY, 1.0 - r[2] / GRAVITY)  # (g_n - a_n)/g
             nbasis = None
+        if p.accel_norm_std is not None:
+            # the norm the accelerometer should read: g, or |g_n - a_n| against a held GPS
+            # acceleration (the averaged GPS mode resets the scale below: no accelerometer then)
+            u = (an - (GRAVITY if nbasis is not None else GRAVITY * norm3(down_n))) / p.accel_norm_std
+            self._r_scale = 1.0 + u * u
 
         if not self._aligned:
             if accel_ok and mag_ok:
@@ -504,7 +507,7 @@ class FerrareseFilter:
         b = self._b
         rate = (g[0] - b[0], g[1] - b[1], g[2] - b[2])
         if p.bias_learn_max_rate is not None:
-            self._freeze_bias = rate[0] * rate[0] + rate[1] * rate[1] + rate[2] * rate[2] > p.bias_learn_max_rate ** 2
+            self._freeze_bias = math.sqrt(rate[0] * rate[0] + rate[1] * rate[1] + rate[2] * rate[2]) > p.bias_learn_max_rate
         gps = self._gps
         if averaged and gps.active(r, dt):
             d = gps.step(self._q, rate, a if accel_ok else None, dt, r)

@@ -66,10 +66,9 @@ class Params:
     """A baro sample more than this after the previous one is discarded, s (ArduPilot: 0.5)."""
     gps_delay_s: float = 0.0
     """Age of a fix when it arrives, s: the held error is the fix minus the horizontal
-    estimate of that long ago, from a history of the estimate (AP_InertialNav's
-    _hist_position_estimate buffers, 0.4 s there), plus the position correction applied since
-    (without it the 1 Hz held-error loop counts those 0.3 s of correction twice). 0: minus the
-    estimate at arrival."""
+    estimate of that long ago with today's position correction: AP_InertialNav's history of
+    the base position plus its current ``_position_correction`` (0.4 s there; the whole past
+    estimate would count the correction made since twice). 0: minus the estimate at arrival."""
 
     def __post_init__(self):
         nonneg("time_constant_xy_s", self.time_constant_xy_s, "s")

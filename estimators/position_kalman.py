@@ -331,13 +331,16 @@ class PositionKalman(PositionFilterState):
                 sv = min(max(epv, pr.min_gps_pos_noise_m), MAX_GPS_POS_NOISE_M)
         return sh * sh, sv * sv, pr.gps_vel_noise_m_s**2
 
-    def _set_from_gps(self, z: np.ndarray, R: np.ndarray) -> None:
+    def _set_state(self, z: np.ndarray, R: np.ndarray) -> None:
         for i in range(3):
             self._p[i] = float(z[i, 0])
             self._v[i] = float(z[i, 1])
             self._P00[i] = float(R[i, 0, 0])
             self._P01[i] = 0.0
             self._P11[i] = float(R[i, 1, 1])
+
+    def _set_from_gps(self, z: np.ndarray, R: np.ndarray) -> None:
+        self._set_state(z, R)
         self._t_gps_s = self._t_s
         self._rejects = 0
 
@@ -364,7 +367,10 @@ class PositionKalman(PositionFilterState):
             z[missing, 1] = [self._v[i] if self._t_gps_s != -math.inf else 0.0 for i in np.flatnonzero(missing)]
             R[missing, 1, 1] = UNMEASURED_VAR
         if self._t_gps_s == -math.inf:
-            self._set_from_gps(z, R)  # at arrival, delay or not: the next fixes correct it
+            # no history before the first fix: it is carried from its epoch to now at its own
+            # velocity (a constant-velocity guess, corrected by the next fixes)
+            z0 = z if self._hist is None else z + np.column_stack([z[:, 1] * self.params.gps_delay_s, np.zeros(3)])
+            self._set_from_gps(z0, R)
             return FuseResult(True, "init", np.zeros(6), np.concatenate([R[:, 0, 0], R[:, 1, 1]]), 0.0)
         h = self._hist
         if h is not None:
@@ -380,30 +386,41 @@ class PositionKalman(PositionFilterState):
         innov_var = np.concatenate([S[:, 0, 0], S[:, 1, 1]])
         ratio = nis / self._chi2_gps
         if not ratio <= 1.0:
-            if h is not None:
-                self._restore(live)
             self.counters["gps_rejected"] += 1
             self._rejects += 1
             if self._rejects >= self.params.max_gps_rejects:
                 self.counters["gps_reset"] += 1
-                self._set_from_gps(z, R)
-                if h is not None:
-                    h.clear()  # the steps before a reset are not this state's past
+                if h is None:
+                    self._set_state(z, R)
+                else:
+                    # reset at the fix's epoch and carried to now by the steps since: set at
+                    # arrival, the state would lag by the delay and be gated out again
+                    self._replay_from(j, ("r", z, R))
+                self._t_gps_s = self._t_s
+                self._rejects = 0
                 return FuseResult(True, "reset", innov, innov_var, ratio)
+            if h is not None:
+                self._restore(live)
             return FuseResult(False, "gate", innov, innov_var, ratio)
         if h is None:
             self._gps_correct(z, R)
         else:
             # fused at the epoch, kept in the history (a later fix with an earlier epoch replays
             # it), then every step since replayed on the corrected state
-            h.insert(j, [h[j][0] if j < len(h) else self._t_s, self._snapshot(), ("g", z, R)])
-            for k in range(j, len(h)):
-                rec = h[k]
-                rec[1] = self._snapshot()
-                self._apply(rec[2])
+            self._replay_from(j, ("g", z, R))
         self._t_gps_s = self._t_s
         self._rejects = 0
         return FuseResult(True, "fused", innov, innov_var, ratio)
+
+    def _replay_from(self, j: int, step: tuple) -> None:
+        """Insert ``step`` at history index ``j`` (the state is the one before record ``j``) and
+        apply it and every later recorded step, each record's state rewritten as it goes."""
+        h = self._hist
+        h.insert(j, [h[j][0] if j < len(h) else self._t_s, self._snapshot(), step])
+        for k in range(j, len(h)):
+            rec = h[k]
+            rec[1] = self._snapshot()
+            self._apply(rec[2])
 
     def _stacked(self) -> tuple:
         x = np.column_stack([self._p, self._v])
@@ -489,8 +506,10 @@ class PositionKalman(PositionFilterState):
             self._predict(step[1], step[2])
         elif kind == "b":
             self._fuse_baro_rate(step[1], step[2])
-        else:
+        elif kind == "g":
             self._gps_correct(step[1], step[2])
+        else:  # "r", a reset to a fix
+            self._set_state(step[1], step[2])
 
     def _epoch_index(self) -> int:
         """Index of the first recorded step at or after the fix's epoch ``t - gps_delay_s`` (the

@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -98,8 +99,12 @@ def test_bias_learn_max_rate_freezes_the_bias_above_the_rate_only():
     np.testing.assert_array_equal(loose.gyro_bias_b, default.gyro_bias_b)
 
 
-def test_both_options_off_are_the_thesis_filter_bit_for_bit():
-    # None is the default for both: the same numbers as a filter built without the fields.
+def test_both_options_inert_are_the_thesis_filter_bit_for_bit():
+    # The options' code paths with values that cannot act (a norm tolerance so wide that the
+    # scale is exactly 1.0, a spin-rate limit no sample reaches) give the thesis filter's
+    # numbers bit for bit: the scaled R, the Joseph form's R block and the gain are the same
+    # arithmetic. (The defaults, None, skip those paths; checked against the pre-option code on
+    # the thesis flights in review.)
     dt = 0.004
     n = int(3 / dt)
     rng = np.random.default_rng(SEED + 2)
@@ -107,9 +112,15 @@ def test_both_options_off_are_the_thesis_filter_bit_for_bit():
                                    gyro_var=1e-5, accel_var=0.004, mag_std=0.005, mag_every=31,
                                    a_n=_shove(n, dt))
     a = run(FerrareseFilter(q0=q[0]), gyro, accel, mag, dt)
-    b = run(FerrareseFilter(FerrareseParams(accel_norm_std=None, bias_learn_max_rate=None), q0=q[0]),
-            gyro, accel, mag, dt)
+    inert = FerrareseFilter(FerrareseParams(accel_norm_std=1e300, bias_learn_max_rate=1e300), q0=q[0])
+    b = run(inert, gyro, accel, mag, dt)
+    assert inert._r_scale == 1.0
     np.testing.assert_array_equal(a, b)
+    heading = FerrareseParams(meas_var_yaw=100.0)
+    c = run(FerrareseFilter(heading, q0=q[0]), gyro, accel, mag, dt)
+    d = run(FerrareseFilter(dataclasses.replace(heading, accel_norm_std=1e300), q0=q[0]), gyro, accel, mag, dt)
+    np.testing.assert_array_equal(c, d)
+    assert np.abs(c - a).max() > 1e-6  # meas_var_yaw does act, so the second check means something
 
 
 def test_every_shipped_params_file_loads_with_its_stated_values():
@@ -128,3 +139,27 @@ def test_every_shipped_params_file_loads_with_its_stated_values():
         assert name == doc["filter"]
         for field, value in doc["params"].items():
             assert getattr(params, field) == pytest.approx(value), (f, field)
+
+
+def test_accel_norm_std_expects_the_gps_norm_when_the_gps_acceleration_corrects_the_reference():
+    # GIVEN the shove above with its acceleration given as a per-sample GPS acceleration
+    # (use_gps_accel without averaging: the reference is g_n - a_n, exact here). THEN the
+    # measured |f| is what that reference expects: the variance scale stays within noise of 1
+    # through the shove (accelerometer noise 0.063 m/s^2 per axis against a sigma of 0.5: the
+    # 4-sigma norm error 0.25 gives s = 1.25), where against g it would be ~85.
+    dt = 0.01
+    n = int(4 / dt)
+    q_true = F.quat_from_euler(0.05, 0.1, 0.3)
+    a_n = _shove(n, dt)
+    rng = np.random.default_rng(SEED)
+    q, gyro, accel, mag = simulate(np.zeros((n, 3)), q_true, dt, rng, gyro_var=1e-5, accel_var=0.004,
+                                   mag_std=0.005, mag_every=12, a_n=a_n)
+    f = FerrareseFilter(FerrareseParams(accel_norm_std=0.5, use_gps_accel=True, gps_accel_average=False), q0=q_true)
+    scale = []
+    for k in range(n):
+        m = None if np.isnan(mag[k, 0]) else mag[k]
+        f.update(gyro[k], accel[k], m, dt, a_n[k])
+        scale.append(f._r_scale)
+    shove = slice(int(1 / dt), int(2 / dt))
+    assert max(scale[shove]) < 1.25, max(scale[shove])
+    assert np.degrees(np.abs(F.euler_error(f.q_nb, q[-1])[:2])).max() < 0.5

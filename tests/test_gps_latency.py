@@ -36,16 +36,22 @@ def test_latency_refuses_values_outside_0_to_2_s(bad):
         GpsParams(latency_s=bad)
 
 
+LATENCY = 0.302  # s: 75.5 frames, so that every epoch falls between two frames
+
+
 def test_a_late_fix_describes_the_truth_of_its_epoch_with_the_same_errors():
-    # GIVEN the same seed with and without a 0.3 s latency, 250 Hz frames of a constantly
-    # accelerating vehicle. THEN every fix of the late receiver is the truth at t - 0.3 s plus
-    # exactly the errors the prompt receiver adds at t (the draws are per epoch, so the streams
-    # stay aligned): position to 1e-6 m (the geodetic round trip; linear interpolation between
-    # frames is off by a dt^2 / 8 = 1.6e-6 m at most, below that for the velocity's exact
-    # linearity), velocity to 1e-12 m/s; utc_s is the epoch's; the fixes come on the same frames.
+    # GIVEN the same seed with and without a 0.302 s latency (half-way between frames), 250 Hz
+    # frames of a constantly accelerating vehicle. THEN every fix of the late receiver is the
+    # truth at t - 0.302 s plus exactly the errors the prompt receiver adds at t (the draws are
+    # per epoch, so the streams stay aligned): position to |a| dt^2 / 8 = 1.6e-6 m per axis
+    # (linear interpolation of a parabola between frames, plus 1e-7 for the geodetic round
+    # trip), velocity to 1e-12 m/s (linear in t: the interpolation is exact); utc_s is the
+    # epoch's; the fixes come on the same frames.
     dt = 0.004
+    a = np.array([0.8, -0.5, 0.1])
+    tol_p = np.abs(a) * dt * dt / 8 + 1e-7
     out = {}
-    for lat in (0.0, 0.3):
+    for lat in (0.0, LATENCY):
         gps = Gps(GpsParams(latency_s=lat), ORIGIN, np.random.default_rng(SEED))
         fixes = []
         for k in range(int(6 / dt) + 1):
@@ -54,17 +60,19 @@ def test_a_late_fix_describes_the_truth_of_its_epoch_with_the_same_errors():
             if f is not None:
                 fixes.append((k, t, f))
         out[lat] = fixes
-    assert [k for k, _, _ in out[0.0]] == [k for k, _, _ in out[0.3]]
-    for (_, t, f0), (_, _, f1) in zip(out[0.0], out[0.3]):
+    assert [k for k, _, _ in out[0.0]] == [k for k, _, _ in out[LATENCY]]
+    worst = np.zeros(3)
+    for (_, t, f0), (_, _, f1) in zip(out[0.0], out[LATENCY]):
         p0 = geodetic_to_ned(f0.lat_deg, f0.lon_deg, f0.alt_m, ORIGIN)
         p1 = geodetic_to_ned(f1.lat_deg, f1.lon_deg, f1.alt_m, ORIGIN)
-        te = max(t - 0.3, 0.0)  # the first epoch: the oldest frame seen
-        err0 = p0 - _truth(t).p_n
-        err1 = p1 - _truth(te).p_n
-        np.testing.assert_allclose(err1, err0, atol=1e-6)
+        te = max(t - LATENCY, 0.0)  # the first epoch: the oldest frame seen
+        d = np.abs((p1 - _truth(te).p_n) - (p0 - _truth(t).p_n))
+        assert np.all(d <= tol_p), (t, d, tol_p)
+        worst = np.maximum(worst, d)
         np.testing.assert_allclose(f1.v_n - _truth(te).v_n, f0.v_n - _truth(t).v_n, atol=1e-12)
         assert f1.t_s == f0.t_s == t
-        assert f1.utc_s == pytest.approx((f0.utc_s - 0.3) % 86400.0, abs=1e-9)
+        assert f1.utc_s == pytest.approx((f0.utc_s - LATENCY) % 86400.0, abs=1e-9)
+    assert worst[0] > 0.5 * tol_p[0]  # the epochs do fall between frames: the bound is reached
 
 
 # ----------------------------------------------------------------------------- filters
@@ -74,7 +82,7 @@ DELAY = 0.3
 LAG = int(round(DELAY / DT))  # 30 steps
 
 
-def _run(flt, p, v, a_meas, deliver, fix_noise, baro_every=2):
+def _run(flt, p, v, a_meas, deliver, fix_noise, baro_every=2, results=None, first_at_rest=False):
     """Steps k = 1..N-1 as the core orders a frame: predict, then the GPS fix due, then the
     barometer. ``deliver[k]``: the index of the epoch whose fix arrives on step k (or -1)."""
     rng = np.random.default_rng(SEED + 1)
@@ -85,9 +93,15 @@ def _run(flt, p, v, a_meas, deliver, fix_noise, baro_every=2):
         e = deliver[k]
         if e >= 0:
             lat, lon, alt = ned_to_geodetic(p[e] + fix_noise[e, :3], ORIGIN)
-            flt.fuse_gps(GpsFix(t_s=k * DT, fix_type=3, lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt),
-                                v_n=v[e] + fix_noise[e, 3:], eph_m=1.5, epv_m=2.0, satellites=8, hdop=1.0,
-                                utc_s=0.0))
+            # first_at_rest: the first fix reports no velocity. A filter told a delay carries its
+            # first fix over the delay at the fix's velocity (it has no history yet), so with
+            # 0 a prompt and a late filter start alike
+            v_fix = np.zeros(3) if (k == 1 and first_at_rest) else v[e] + fix_noise[e, 3:]
+            res = flt.fuse_gps(GpsFix(t_s=k * DT, fix_type=3, lat_deg=float(lat), lon_deg=float(lon),
+                                      alt_m=float(alt), v_n=v_fix, eph_m=1.5, epv_m=2.0, satellites=8, hdop=1.0,
+                                      utc_s=0.0))
+            if results is not None:
+                results.append(res.reason)
         if k % baro_every == 0:
             pr = float(isa_pressure(ORIGIN[2] - p[k, 2])) + 3.0 * baro_noise[k]
             flt.fuse_baro(BaroSample(k * DT, pr, 288.15))
@@ -104,9 +118,20 @@ def _trajectory(T=40.0, speed=5.0):
     return t, p, v, a
 
 
+def _from_rest(T=40.0, amp=15.0):
+    """A vehicle that starts at rest: p = amp (1 - cos w t) north-east, v = amp w sin w t."""
+    t = np.arange(int(round(T / DT)) + 1) * DT
+    w = 2 * math.pi / 15.0
+    c = np.array([1.0, 0.6, -0.1])
+    p = amp * np.outer(1 - np.cos(w * t), c)
+    v = amp * w * np.outer(np.sin(w * t), c)
+    a = amp * w * w * np.outer(np.cos(w * t), c)
+    return t, p, v, a
+
+
 def _schedule(n, lag):
-    """Epochs every 1 s from step 100 (the first fix, at step 0, initialises both filters the
-    same way: a filter starts from its first fix at arrival, delay or not)."""
+    """Epochs every 1 s from step 100, delivered ``lag`` steps late; the first fix (epoch 0,
+    step 1) initialises every filter the same way."""
     deliver = np.full(n, -1)
     deliver[1] = 0
     for e in range(100, n - lag, 100):
@@ -120,7 +145,9 @@ def test_kalman_fuses_a_late_fix_exactly_as_on_time():
     # THEN from the late arrival on, the late filter's state and covariance equal the prompt
     # one's (the same steps applied in the same order: to 1e-9, in practice bit for bit), and
     # before it they differ (the late filter has not seen the fix yet).
-    t, p, v, a = _trajectory()
+    # (The vehicle starts at rest and the first fix reports zero velocity, so that both filters
+    # start from the same state: see _run.)
+    t, p, v, a = _from_rest()
     rng = np.random.default_rng(SEED)
     a_meas = a + 0.05 * rng.standard_normal(a.shape)
     noise = np.column_stack([1.5 * rng.standard_normal((len(t), 3)), 0.1 * rng.standard_normal((len(t), 3))])
@@ -129,8 +156,8 @@ def test_kalman_fuses_a_late_fix_exactly_as_on_time():
     on_time = np.full(len(t), -1)
     on_time[1] = 0
     on_time[deliver[deliver > 0]] = deliver[deliver > 0]  # the same fixes, each on its epoch's step
-    est0 = _run(prompt, p, v, a_meas, on_time, noise)
-    est1 = _run(late, p, v, a_meas, deliver, noise)
+    est0 = _run(prompt, p, v, a_meas, on_time, noise, first_at_rest=True)
+    est1 = _run(late, p, v, a_meas, deliver, noise, first_at_rest=True)
     delivered = np.flatnonzero(deliver > 0)
     assert len(delivered) >= 35
     for k in delivered:
@@ -170,6 +197,37 @@ def test_a_filter_told_the_delay_loses_the_lag_error(kind):
     v_lag = 5.0 * DELAY
     assert rmse["told"] < rmse["baseline"] + 0.1 * v_lag, rmse
     assert rmse["not told"] > rmse["baseline"] + 0.5 * v_lag, rmse
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.9])
+def test_a_reset_under_a_delay_lands_on_the_vehicle_not_behind_it(delay):
+    # GIVEN a 10 m/s circle and five fixes in a row 200 m off (a receiver glitch), so that the
+    # filter resets to the glitched fix (max_gps_rejects = 5) and then rejects the next until
+    # it resets back. With fixes 0.9 s old a reset applied at arrival would put the state
+    # v L = 9 m behind the vehicle, every later fix would be gated out and it would reset
+    # again, for good. Applied at the fix's epoch and replayed, the reset is carried to now.
+    # THEN after the glitches the filter resets the same number of times as without a delay
+    # (twice: onto the glitch, then back) and fuses every later fix, and its horizontal RMSE
+    # from 10 s after the glitches is within 1 m of the GPS noise (1.5 m per axis).
+    t, p, v, a = _trajectory(T=60.0, speed=10.0)
+    rng = np.random.default_rng(SEED)
+    a_meas = a + 0.05 * rng.standard_normal(a.shape)
+    noise = np.column_stack([1.5 * rng.standard_normal((len(t), 3)), 0.1 * rng.standard_normal((len(t), 3))])
+    glitched = range(1500, 2000, 100)
+    for e in glitched:
+        noise[e, :2] += 200.0
+    lag = int(round(delay / DT))
+    reasons = []
+    flt = PositionKalman(Params(gps_delay_s=delay))
+    est = _run(flt, p, v, a_meas, _schedule(len(t), lag), noise, results=reasons)
+    assert flt.counters["gps_reset"] == 2, (flt.counters, "".join(r[0] for r in reasons))
+    after = reasons[len(reasons) - reasons[::-1].index("reset"):]
+    assert len(after) >= 30 and all(r == "fused" for r in after), reasons
+    o = flt.origin
+    p_f = geodetic_to_ned(*ned_to_geodetic(p, ORIGIN), (o.lat_deg, o.lon_deg, o.alt_m))
+    m = t > 30.0
+    rmse = np.sqrt(np.mean((est[m, :2] - p_f[m, :2]) ** 2, axis=0))
+    assert np.all(rmse < 1.5 + 1.0), rmse
 
 
 @pytest.mark.parametrize("bad", [-0.1, 2.5, math.inf])
