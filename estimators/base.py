@@ -39,6 +39,8 @@ magnetometer correction (``'mag_zero'``); the state never becomes non-finite.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 MAX_DT_S = 0.5
@@ -66,3 +68,15 @@ def check_dt(dt: float) -> float:
 def finite_sample(*arrays) -> bool:
     """True when every given array (``None`` skipped) is finite."""
     return all(a is None or bool(np.all(np.isfinite(a))) for a in arrays)
+
+
+MAX_GPS_DELAY_S = 2.0
+"""s, the largest ``gps_delay_s`` a filter accepts (the simulator's largest GPS latency)."""
+
+
+def check_gps_delay(value) -> float:
+    """``gps_delay_s`` (the age of a GPS fix when it arrives, s) validated: in [0, 2]."""
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            and 0.0 <= value <= MAX_GPS_DELAY_S):
+        raise ValueError(f"gps_delay_s must be in [0, {MAX_GPS_DELAY_S:g}] s, got {value!r}")
+    return float(value)

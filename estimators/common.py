@@ -359,6 +359,58 @@ def released_var(current: float, start: float, std_rad_s: float | None, scale: f
     return var if var > current else None
 
 
+class DelayedIntegral:
+    """A running integral of a 3-vector over the filter's time (the sum of its dts), kept as a
+    short timed history so that the integral over a window ending ``delay_s`` ago can be taken:
+    the specific force over the interval a late GPS velocity difference describes
+    (docs/position_and_calibration.md, "GPS latency"). :meth:`take` returns the integral and
+    duration from the previous take's end to ``now - delay_s`` (linear interpolation between
+    samples; the oldest kept sample when the window reaches further back than
+    ``delay_s + window_max_s``)."""
+
+    def __init__(self, delay_s: float, window_max_s: float = 5.0):
+        from collections import deque
+
+        self.delay_s = float(delay_s)
+        self.keep_s = self.delay_s + float(window_max_s)
+        self._h = deque([(0.0, 0.0, 0.0, 0.0)])  # (t, integral x, y, z)
+        self.t = 0.0
+        self._mark = (0.0, 0.0, 0.0, 0.0)
+
+    def add(self, v, dt: float) -> None:
+        t, sx, sy, sz = self._h[-1]
+        self.t = t + dt
+        self._h.append((self.t, sx + v[0] * dt, sy + v[1] * dt, sz + v[2] * dt))
+        h = self._h
+        while len(h) > 2 and h[1][0] < self.t - self.keep_s:
+            h.popleft()
+
+    def advance(self, dt: float) -> None:
+        """Time passes without a sample (the integral holds)."""
+        self.add((0.0, 0.0, 0.0), dt)
+
+    def _at(self, te: float) -> tuple:
+        h = self._h
+        if te <= h[0][0]:
+            return h[0]
+        for k in range(len(h) - 1, 0, -1):
+            t0 = h[k - 1][0]
+            if t0 <= te:
+                a, b = h[k - 1], h[k]
+                w = (te - t0) / (b[0] - t0) if b[0] > t0 else 1.0
+                return (te, a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]), a[3] + w * (b[3] - a[3]))
+        return h[0]
+
+    def take(self) -> tuple:
+        """``((integral x, y, z), duration)`` since the previous take's window end."""
+        e = self._at(max(self.t - self.delay_s, 0.0))
+        m = self._mark
+        if m[0] < self._h[0][0]:
+            m = self._h[0]
+        self._mark = e
+        return (e[1] - m[1], e[2] - m[2], e[3] - m[3]), max(e[0] - m[0], 0.0)
+
+
 class AveragedGpsGravity:
     """ArduPilot's like-with-like GPS correction for filters that fuse a gravity direction
     (docs/attitude_filters.md, Madgwick section): integrates the measured specific force in the
@@ -366,11 +418,14 @@ class AveragedGpsGravity:
     measured direction onto the expected ``(a_gps - g)/|.|`` is the estimate's tilt error, and
     the true gravity direction in body axes it implies is held, turned by the gyro, until the
     next.  ``decl_cs``: (cos, sin) of the filter frame's offset from true north (the GPS
-    acceleration comes in true NED)."""
+    acceleration comes in true NED).  ``delay_s`` > 0: the GPS acceleration arrives that old,
+    and is compared with the specific force over the window of its own epochs
+    (:class:`DelayedIntegral`)."""
 
-    def __init__(self, timeout_s: float, decl_cs=(1.0, 0.0)):
+    def __init__(self, timeout_s: float, decl_cs=(1.0, 0.0), delay_s: float = 0.0):
         self.timeout_s = timeout_s
         self.decl_cs = decl_cs
+        self.delay_s = delay_s
         self.reset()
 
     def reset(self) -> None:
@@ -378,6 +433,7 @@ class AveragedGpsGravity:
         self.ra_dt = 0.0
         self.age_s = math.inf  # since the last GPS acceleration
         self.down_b = None  # the gravity direction in body axes the last one implied
+        self._delayed = DelayedIntegral(self.delay_s) if self.delay_s > 0.0 else None
 
     def active(self, accel_ref, dt: float) -> bool:
         """Whether this sample is in GPS mode (a GPS acceleration now or within the timeout)."""
@@ -392,13 +448,18 @@ class AveragedGpsGravity:
         if accel is not None:
             ax, ay, az = accel
             r = self.ra_sum
-            self.ra_sum = (
-                r[0] + ((1 - 2 * (y * y + z * z)) * ax + 2 * (x * y - w * z) * ay + 2 * (x * z + w * y) * az) * dt,
-                r[1] + (2 * (x * y + w * z) * ax + (1 - 2 * (x * x + z * z)) * ay + 2 * (y * z - w * x) * az) * dt,
-                r[2] + (2 * (x * z - w * y) * ax + 2 * (y * z + w * x) * ay + (1 - 2 * (x * x + y * y)) * az) * dt,
-            )
+            fx = (1 - 2 * (y * y + z * z)) * ax + 2 * (x * y - w * z) * ay + 2 * (x * z + w * y) * az
+            fy = 2 * (x * y + w * z) * ax + (1 - 2 * (x * x + z * z)) * ay + 2 * (y * z - w * x) * az
+            fz = 2 * (x * z - w * y) * ax + 2 * (y * z + w * x) * ay + (1 - 2 * (x * x + y * y)) * az
+            self.ra_sum = (r[0] + fx * dt, r[1] + fy * dt, r[2] + fz * dt)
             self.ra_dt += dt
+            if self._delayed is not None:
+                self._delayed.add((fx, fy, fz), dt)
+        elif self._delayed is not None:
+            self._delayed.advance(dt)
         if accel_ref is not None:
+            if self._delayed is not None:
+                self.ra_sum, self.ra_dt = self._delayed.take()
             self.age_s = 0.0
             c, s = self.decl_cs
             sx = c * accel_ref[0] + s * accel_ref[1]  # expected specific force a_n - g_n, filter frame

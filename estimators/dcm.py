@@ -30,9 +30,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from estimators.base import MIN_ACCEL_NORM
+from estimators.base import MIN_ACCEL_NORM, check_gps_delay
 from estimators.common import (
     EV_FREEFALL,
+    DelayedIntegral,
     EV_STATE_RESET,
     StreamingAttitudeFilter,
     batch_inputs,
@@ -89,6 +90,9 @@ class DcmParams:
     # accelerometer against the latest GPS acceleration held (docs/attitude_filters.md)
     gps_accel_average: bool = True
     gps_timeout_s: float = 2.5  # s without a GPS acceleration: back to the per-sample gravity reference
+    # s, age of a GPS fix when it arrives (ArduPilot GPS_DELAY_MS): the averaged drift correction
+    # compares the GPS acceleration with the specific force over its own epochs' window
+    gps_delay_s: float = 0.0
     mag_norm_tol: float = math.inf  # relative |m| deviation refused by the gate (inf = no gate, ArduPilot)
     mag_dip_tol_rad: float = math.inf  # rad, dip deviation refused by the gate (inf = no gate)
 
@@ -109,6 +113,7 @@ class DcmParams:
         check_range("spin_rate_limit_rad_s", self.spin_rate_limit_rad_s, 0.0, 1000.0)
         check_range("yaw_p_decay_tau_s", self.yaw_p_decay_tau_s, 0.0, math.inf, lo_open=True)
         check_range("gps_timeout_s", self.gps_timeout_s, 0.0, 60.0, lo_open=True)
+        check_gps_delay(self.gps_delay_s)
         if not isinstance(self.gps_accel_average, bool):
             raise ValueError(f"gps_accel_average must be a bool, got {self.gps_accel_average!r}")
         check_field_params(self)
@@ -181,9 +186,11 @@ def _tilt_pi(r, m, e, gain, ki_dt, integrate, sums) -> tuple:
     return (ebx * gain, eby * gain, ebz * gain), sums
 
 
-def dcm_step(p: DcmParams, s: DcmState, gyro, accel, mag, dt, accel_ref) -> tuple:
+def dcm_step(p: DcmParams, s: DcmState, gyro, accel, mag, dt, accel_ref, ra_window=None) -> tuple:
     """One DCM update; pure. ``accel`` / ``mag`` / ``accel_ref`` are 3-tuples or ``None`` (not to
-    be fused), ``mag`` non-zero. Returns ``(new_state, events)``."""
+    be fused), ``mag`` non-zero. ``ra_window``: ``((sum x, y, z), duration)`` of the earth-frame
+    specific force to compare a (late) ``accel_ref`` with, instead of the sum since the last
+    one (``gps_delay_s``). Returns ``(new_state, events)``."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = s.R
     oix, oiy, oiz = s.omega_I
     # _omega = gyro + omega_I: the spin rate excludes the P terms (no positive feedback)
@@ -241,6 +248,8 @@ def dcm_step(p: DcmParams, s: DcmState, gyro, accel, mag, dt, accel_ref) -> tupl
             rat += dt
         if accel_ref is not None:
             gps_age = 0.0
+            if ra_window is not None:
+                ras, rat = ra_window
             ex, ey, ez = accel_ref[0], accel_ref[1], accel_ref[2] - GRAVITY
             en = norm3((ex, ey, ez))
             mn = norm3(ras)
@@ -333,13 +342,27 @@ class DcmFilter(StreamingAttitudeFilter):
     def __init__(self, params: DcmParams | None = None, q0=None):
         self._state = dcm_initial_state((1.0, 0.0, 0.0, 0.0))
         super().__init__(DcmParams() if params is None else params, q0)
+        p = self.params
+        # gps_delay_s: the earth-frame specific force as a timed integral, for late GPS accelerations
+        self._delayed = DelayedIntegral(p.gps_delay_s) if p.gps_delay_s > 0.0 and p.gps_accel_average else None
 
     def _set_attitude(self, q_nb) -> None:
         s = self._state
         self._state = s._replace(R=quat_to_rows(q_nb), omega_P=_Z3, omega_yaw_P=_Z3)
 
     def _step(self, gyro, accel, mag, dt, accel_ref) -> int:
-        self._state, ev = dcm_step(self.params, self._state, gyro, accel, mag, dt, accel_ref)
+        d = self._delayed
+        window = d.take() if d is not None and accel_ref is not None else None
+        self._state, ev = dcm_step(self.params, self._state, gyro, accel, mag, dt, accel_ref, window)
+        if d is not None:
+            s = self._state
+            if accel is not None and s.gps_age < self.params.gps_timeout_s:
+                r = s.R  # the attitude dcm_step integrated this sample's specific force with
+                d.add((r[0] * accel[0] + r[1] * accel[1] + r[2] * accel[2],
+                       r[3] * accel[0] + r[4] * accel[1] + r[5] * accel[2],
+                       r[6] * accel[0] + r[7] * accel[1] + r[8] * accel[2]), dt)
+            else:
+                d.advance(dt)
         return ev
 
     def _down_b(self) -> tuple:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt  # noqa: F401
+from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay  # noqa: F401
 from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, norm3, quat_to_rows, release_direction
 from estimators.common import released_var as _released_var
 from quadsitl.frames import GRAVITY, IDENTITY_Q, mag_field_ned
@@ -116,6 +116,10 @@ class FerrareseParams:
     against the latest GPS acceleration held (docs/attitude_filters.md)."""
     gps_timeout_s: float = 2.5
     """s without a GPS acceleration before the accelerometer alone is used again."""
+    gps_delay_s: float = 0.0
+    """s, age of a GPS fix when it arrives (ArduPilot's GPS_DELAY_MS): with ``gps_accel_average``
+    the GPS acceleration is compared with the specific force over its own epochs' window
+    (estimators.common.DelayedIntegral)."""
     init_att_std: float = 0.05 * math.sqrt(NOISE_SCALE)
     """Initial std of each quaternion component on the scale of ``q_att``: 0.05 (about the
     half-angle error, rad) x sqrt(:data:`NOISE_SCALE`)."""
@@ -170,6 +174,7 @@ class FerrareseParams:
             raise ValueError(f"mag_inclination_rad must be in (-pi/2, pi/2) rad, got {self.mag_inclination_rad!r}")
         if not (isinstance(self.gps_timeout_s, (int, float)) and 0.0 < self.gps_timeout_s <= 60.0):
             raise ValueError(f"gps_timeout_s must be in (0, 60] s, got {self.gps_timeout_s!r}")
+        check_gps_delay(self.gps_delay_s)
         for name in ("accel_only_update", "use_gps_accel", "gps_accel_average", "static_reconverge",
                      "release_bias_on_realign"):
             if not isinstance(getattr(self, name), bool):
@@ -381,7 +386,7 @@ class FerrareseFilter:
         self._b = (0.0, 0.0, 0.0)
         self._r_scale = 1.0  # accel_norm_std's factor on R for the current sample
         self._freeze_bias = False  # bias_learn_max_rate exceeded on the current sample
-        self._gps = AveragedGpsGravity(p.gps_timeout_s)  # gps_accel_average's state (filter frame = NED)
+        self._gps = AveragedGpsGravity(p.gps_timeout_s, delay_s=p.gps_delay_s)  # gps_accel_average's state (filter frame = NED)
         self._mag_ref_norm = math.nan  # the near-zero policy's reference (common.mag_floor)
         self._mag_age_s = 0.0  # s since the last non-zero magnetometer reading
         self.counters = {

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.base import MIN_ACCEL_NORM
+from estimators.base import MIN_ACCEL_NORM, check_gps_delay
 from estimators.common import (
     AveragedGpsGravity,
     EV_FREEFALL,
@@ -77,6 +77,9 @@ class MadgwickParams:
     # the per-sample accelerometer against the latest GPS acceleration held
     gps_accel_average: bool = True
     gps_timeout_s: float = 2.5  # s without a GPS acceleration: back to the accelerometer alone
+    # s, age of a GPS fix when it arrives (ArduPilot GPS_DELAY_MS): with gps_accel_average the GPS
+    # acceleration is compared with the specific force over its own epochs' window
+    gps_delay_s: float = 0.0
 
     def __post_init__(self):
         check_range("gyro_error_rad_s", self.gyro_error_rad_s, 0.0, 100.0)
@@ -85,6 +88,7 @@ class MadgwickParams:
         check_range("zeta", self.zeta, 0.0, 100.0)
         check_range("mag_hold_s", self.mag_hold_s, 0.0, 10.0)
         check_range("gps_timeout_s", self.gps_timeout_s, 0.0, 60.0, lo_open=True)
+        check_gps_delay(self.gps_delay_s)
         if not isinstance(self.gps_accel_average, bool):
             raise ValueError(f"gps_accel_average must be a bool, got {self.gps_accel_average!r}")
         check_field_params(self)
@@ -197,7 +201,7 @@ class MadgwickFilter(StreamingAttitudeFilter):
         self._mag_hold = None  # last fused magnetometer sample, rotated to the current body axes
         self._mag_age = math.inf
         p = MadgwickParams() if params is None else params
-        self._gps = AveragedGpsGravity(p.gps_timeout_s, p.decl_cs)  # gps_accel_average's state
+        self._gps = AveragedGpsGravity(p.gps_timeout_s, p.decl_cs, p.gps_delay_s)  # gps_accel_average's state
         super().__init__(p, q0)
 
     @property

@@ -28,14 +28,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.base import check_dt
+from estimators.base import check_dt, check_gps_delay
 from estimators.position import (FuseResult, nonneg, positive, LocalOrigin, PositionFilterState, accel_ok, baro_altitude_ln,
                                  check_baro, check_fix, no_fix_result, run_batch, temperature_ok)
 from quadsitl.frames import T0_K
 from quadsitl.samples import BaroSample, GpsFix
 
-MAX_GPS_DELAY_S = 2.0
-"""s, the largest ``gps_delay_s`` accepted (as estimators.position_kalman)."""
 
 
 @dataclass(frozen=True)
@@ -78,8 +76,7 @@ class Params:
         positive("glitch_radius_m", self.glitch_radius_m, "m")
         nonneg("glitch_accel_max_m_s2", self.glitch_accel_max_m_s2, "m/s^2")
         positive("baro_max_gap_s", self.baro_max_gap_s, "s")
-        if not (math.isfinite(self.gps_delay_s) and 0.0 <= self.gps_delay_s <= MAX_GPS_DELAY_S):
-            raise ValueError(f"gps_delay_s must be in [0, {MAX_GPS_DELAY_S:g}] s, got {self.gps_delay_s!r}")
+        check_gps_delay(self.gps_delay_s)
         for name in ("max_gps_rejects", "baro_ground_samples"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):

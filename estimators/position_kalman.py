@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
-from estimators.base import check_dt
+from estimators.base import check_dt, check_gps_delay
 from estimators.position import (FuseResult, positive, LocalOrigin, PositionFilterState, accel_ok, check_baro, check_fix,
                                  no_fix_result, run_batch)
 from quadsitl.frames import isa_altitude
@@ -38,8 +38,6 @@ from quadsitl.samples import BaroSample, GpsFix
 P_N = slice(0, 3)
 V_N = slice(3, 6)
 
-MAX_GPS_DELAY_S = 2.0
-"""s, the largest ``gps_delay_s`` accepted (the simulator's largest latency)."""
 HISTORY_MARGIN_S = 0.5
 """s kept in the history beyond ``gps_delay_s``, for a fix that arrives late."""
 
@@ -101,8 +99,7 @@ class Params:
         positive("baro_max_gap_s", self.baro_max_gap_s, "s")
         if not (math.isfinite(self.baro_warmup_tau) and self.baro_warmup_tau >= 0.0):
             raise ValueError(f"baro_warmup_tau must be a finite number >= 0, got {self.baro_warmup_tau!r}")
-        if not (math.isfinite(self.gps_delay_s) and 0.0 <= self.gps_delay_s <= MAX_GPS_DELAY_S):
-            raise ValueError(f"gps_delay_s must be in [0, {MAX_GPS_DELAY_S:g}] s, got {self.gps_delay_s!r}")
+        check_gps_delay(self.gps_delay_s)
         if not (0.0 < self.gate_probability < 1.0):
             raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability!r}")
         if not (isinstance(self.max_gps_rejects, int) and self.max_gps_rejects >= 1):

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, finite_sample  # noqa: F401
+from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay, finite_sample  # noqa: F401
 from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, release_direction, yaw_turned
 from estimators.common import released_var as _released_var
 from estimators.triad import DegenerateObservation, triad_dcm
@@ -103,6 +103,10 @@ class SuhParams:
     fix).  False: the per-sample accelerometer against the latest GPS acceleration held."""
     gps_timeout_s: float = 2.5
     """s without a GPS acceleration before the accelerometer alone is used again."""
+    gps_delay_s: float = 0.0
+    """s, age of a GPS fix when it arrives (ArduPilot's GPS_DELAY_MS): with ``gps_accel_average``
+    the GPS acceleration is compared with the specific force over its own epochs' window
+    (estimators.common.DelayedIntegral)."""
     gps_accel_noise_var: float = 0.25
     """Variance added to R_a when the GPS acceleration corrects the reference, (m/s^2)^2 per
     axis: a 1 Hz velocity difference (0.1 m/s noise) is 0.14 m/s^2 of noise, and its 0.5 s lag
@@ -161,6 +165,7 @@ class SuhParams:
             raise ValueError(f"mag_inclination_rad must be in (-pi/2, pi/2) rad, got {self.mag_inclination_rad!r}")
         if not (isinstance(self.gps_timeout_s, (int, float)) and 0.0 < self.gps_timeout_s <= 60.0):
             raise ValueError(f"gps_timeout_s must be in (0, 60] s, got {self.gps_timeout_s!r}")
+        check_gps_delay(self.gps_delay_s)
         for name in ("adaptive_ext_acc", "use_gps_accel", "mag_bias_update", "gps_accel_average", "static_reconverge",
                      "release_bias_on_realign"):
             if not isinstance(getattr(self, name), bool):
@@ -407,7 +412,7 @@ class SuhFilter:
         self._P = self._P0.copy()
         self._bg = np.zeros(3)
         self._ba = np.zeros(3)
-        self._gps = AveragedGpsGravity(self.params.gps_timeout_s)  # gps_accel_average's state
+        self._gps = AveragedGpsGravity(self.params.gps_timeout_s, delay_s=self.params.gps_delay_s)  # gps_accel_average's state
         self._mag_ref_norm = math.nan  # the near-zero policy's reference (common.mag_floor)
         self._mag_age_s = 0.0  # s since the last non-zero magnetometer reading
         self._res = np.zeros((p.ext_acc_window, 3))

@@ -119,13 +119,16 @@ def params_with_gps_accel(params: dict, names, on: bool = True) -> dict:
     return out
 
 
-def params_with_gps_delay(params: dict, position: str, delay_s: float) -> dict:
-    """``params`` with the position filter ``position`` told that fixes arrive ``delay_s`` old
-    (``gps_delay_s``; its defaults where it has no entry); unchanged for 0."""
+def params_with_gps_delay(params: dict, position: str, delay_s: float, attitude=()) -> dict:
+    """``params`` with the position filter ``position`` and the attitude filters ``attitude``
+    told that fixes arrive ``delay_s`` old (``gps_delay_s``: the position filter fuses each at
+    its epoch, an attitude filter compares its GPS acceleration with the specific force of
+    those epochs); their defaults where they have no entry; unchanged for 0."""
     out = dict(params)
     if delay_s:
-        cls = POSITION_FILTERS[position][0]
-        out[position] = dataclasses.replace(out.get(position, cls()), gps_delay_s=float(delay_s))
+        for name in (position, *attitude):
+            cls = (POSITION_FILTERS.get(name) or ATTITUDE_FILTERS[name])[0]
+            out[name] = dataclasses.replace(out.get(name, cls()), gps_delay_s=float(delay_s))
     return out
 
 

@@ -15,6 +15,7 @@ from click.testing import CliRunner
 from estimators.position_ardupilot import Params as APParams
 from estimators.position_ardupilot import PositionArduPilot
 from estimators.position_kalman import Params, PositionKalman
+from quadsitl import frames as F
 from quadsitl.frames import geodetic_to_ned, isa_pressure, ned_to_geodetic
 from quadsitl.samples import BaroSample, GpsFix, TruthState
 from sitl.sensors.gps import Gps, GpsParams
@@ -270,3 +271,75 @@ def test_cli_passes_the_delay_to_the_position_filter():
     assert cfg.params["ardupilot"].gps_delay_s == 0.25
     cfg = build_core_config("dcm", "kalman", "2.5", False, tuning="defaults")
     assert "kalman" not in cfg.params
+
+
+# ----------------------------------------------------------------------------- attitude filters
+
+
+def test_delayed_integral_takes_contiguous_windows_of_the_integral():
+    # GIVEN f(t) = (cos t, sin 2t, 1) integrated in 4 ms steps (rectangle rule: the value at the
+    # end of each step), windows taken every 1 s with a 0.3 s delay. THEN each window is the
+    # integral over [previous end, now - 0.3] to the rectangle rule's error (dt/2 |f'| T ~ 4e-3
+    # per 1 s window) and the windows tile the time: their durations sum to the last end.
+    from estimators.common import DelayedIntegral
+
+    dt, d = 0.004, 0.3
+    di = DelayedIntegral(d)
+    ends, total = [], 0.0
+    for k in range(1, 2501):
+        t = k * dt
+        di.add((math.cos(t), math.sin(2 * t), 1.0), dt)
+        if k % 250 == 0:
+            (sx, sy, sz), dur = di.take()
+            t1 = t - d
+            t0 = t1 - dur
+            assert sx == pytest.approx(math.sin(t1) - math.sin(t0), abs=5e-3)
+            assert sy == pytest.approx((math.cos(2 * t0) - math.cos(2 * t1)) / 2, abs=5e-3)
+            assert sz == pytest.approx(dur, abs=1e-9)
+            total += dur
+            ends.append(t1)
+    assert total == pytest.approx(ends[-1], abs=1e-9)
+
+
+@pytest.mark.parametrize("name", ["dcm", "madgwick", "suh", "ferrarese"])
+def test_an_attitude_filter_told_the_delay_compares_like_with_like(name):
+    # GIVEN a level, non-rotating vehicle shoved north at 3 m/s^2 for 1.5 s (the accelerometer
+    # alone would read a 17 deg tilt) and its GPS acceleration, the mean over each 1 s GPS
+    # interval (the 1 Hz velocity difference), given on the fix's frame as the core does. WHEN
+    # the fixes arrive 0.3 s late. THEN a filter told gps_delay_s = 0.3 keeps its tilt within
+    # 0.5 deg of the same filter given the fixes on time, while the one not told compares a
+    # window 0.3 s off, a mismatch of 3 m/s^2 x 0.3 s / 1 s = 0.9 m/s^2 at the shove's edges
+    # (5 deg of apparent tilt), and strays by over twice the told one's difference plus 0.3 deg.
+    from helpers_kalman import simulate
+
+    from quadsitl.estimation import ATTITUDE_FILTERS
+
+    dt = 0.004
+    n = int(12 / dt)
+    t = np.arange(n) * dt
+    a_n = np.zeros((n, 3))
+    a_n[(t >= 4.2) & (t < 5.7), 0] = 3.0
+    q_true = np.array([1.0, 0.0, 0.0, 0.0])
+    rng = np.random.default_rng(SEED)
+    q, gyro, accel, mag = simulate(np.zeros((n, 3)), q_true, dt, rng, gyro_var=1e-6, accel_var=1e-4,
+                                   mag_std=0.001, mag_every=32, a_n=a_n)
+    per = int(round(1.0 / dt))
+    lag = int(round(DELAY / dt))
+    ref = {k: a_n[k - per + 1:k + 1].mean(axis=0) for k in range(per, n, per)}  # mean over the epoch's interval
+    pcls, fcls, _ = ATTITUDE_FILTERS[name]
+    tilt = {}
+    for label, told, shift in (("on time", 0.0, 0), ("told", DELAY, lag), ("not told", 0.0, lag)):
+        p = dataclasses.replace(pcls(), use_gps_accel=True, gps_accel_average=True, gps_delay_s=told)
+        f = fcls(p, q0=q_true)
+        err = np.empty(n)
+        for k in range(n):
+            e = k - shift
+            r = ref.get(e) if e in ref else None
+            m = None if np.isnan(mag[k, 0]) else mag[k]
+            f.update(gyro[k], accel[k], m, dt, r)
+            err[k] = np.degrees(np.abs(F.euler_error(f.q_nb, q[k])[:2])).max()
+        tilt[label] = err
+    diff_told = np.abs(tilt["told"] - tilt["on time"]).max()
+    diff_not = np.abs(tilt["not told"] - tilt["on time"]).max()
+    assert diff_told < 0.5, (diff_told, diff_not)
+    assert diff_not > 2 * diff_told + 0.3, (diff_told, diff_not)

@@ -66,8 +66,9 @@ def core_options(f):
     f = click.option("--gps-delay", "gps_delay_s", type=click.FloatRange(0.0, 2.0), default=0.0, show_default=True,
                      help="Age of each GPS fix when it arrives, s (ArduPilot's GPS_DELAY_MS): the position "
                           "filter fuses it against its state of that long ago (the Kalman filter replays "
-                          "the steps since). Set it to the receiver's latency, e.g. the simulator's "
-                          "[sensors.gps] latency_s. 0 = fused at arrival.")(f)
+                          "the steps since), and with --gps-accel each attitude filter compares the GPS "
+                          "acceleration with its specific force of those epochs. Set it to the receiver's "
+                          "latency, e.g. the simulator's [sensors.gps] latency_s. 0 = fused at arrival.")(f)
     f = click.option("--position", type=click.Choice(["kalman", "ardupilot"]), default="kalman", show_default=True,
                      help="Position filter: the thesis's 6-state Kalman filter or ArduPilot-style dead reckoning.")(f)
     f = click.option("--attitude", default="dcm,madgwick,suh,ferrarese", show_default=True, help=ATTITUDE_HELP)(f)
@@ -96,7 +97,6 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
 
     params = dict(FLIGHT_PARAMS) if tuning == "flight" else {}
     params.update(load_params(params_files))
-    params = params_with_gps_delay(params, position, gps_delay_s)  # position: a click.Choice of the filters
     offsets = None
     if compass_offsets is not None:
         from quadsitl.compass_cal import read_offsets_toml
@@ -111,6 +111,7 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
             sys.exit(2)
     try:
         names = parse_attitude(attitude)
+        params = params_with_gps_delay(params, position, gps_delay_s, names)  # position: a click.Choice
         if gps_accel:  # every filter's own switch too (Suh's and Ferrarese's are off by default)
             from quadsitl.estimation import params_with_gps_accel
 

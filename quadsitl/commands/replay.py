@@ -77,7 +77,7 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
             params = params_with_gps_accel(params, _names(attitude))
         from quadsitl.estimation import params_with_gps_delay
 
-        params = params_with_gps_delay(params, position, gps_delay_s)
+        params = params_with_gps_delay(params, position, gps_delay_s, _names(attitude))
         cfg = CoreConfig(attitude=_names(attitude), position=position, declination_deg=declination_deg,
                          params=params, gps_accel=gps_accel, rest_calibration_s=gyro_cal_s, mag_offsets_t=offsets)
     except ValueError as exc:
