@@ -387,27 +387,26 @@ class PositionKalman(PositionFilterState):
             self._rejects += 1
             if self._rejects >= self.params.max_gps_rejects:
                 self.counters["gps_reset"] += 1
-                if h is None:
-                    self._set_state(z, R)
-                else:
-                    # reset at the fix's epoch and carried to now by the steps since: set at
-                    # arrival, the state would lag by the delay and be gated out again
-                    self._replay_from(j, ("r", z, R))
-                self._t_gps_s = self._t_s
-                self._rejects = 0
+                # with a delay, reset at the fix's epoch and carried to now by the steps since:
+                # set at arrival, the state would lag by the delay and be gated out again
+                self._accept(("r", z, R), j if h is not None else None)
                 return FuseResult(True, "reset", innov, innov_var, ratio)
             if h is not None:
                 self._restore(live)
             return FuseResult(False, "gate", innov, innov_var, ratio)
-        if h is None:
-            self._gps_correct(z, R)
+        # with a delay, fused at the epoch, kept in the history (a later fix with an earlier
+        # epoch replays it), then every step since replayed on the corrected state
+        self._accept(("g", z, R), j if h is not None else None)
+        return FuseResult(True, "fused", innov, innov_var, ratio)
+
+    def _accept(self, step: tuple, j: int | None) -> None:
+        """Apply a fusion or reset ``step`` now (no delay, ``j`` None) or at history index ``j``."""
+        if j is None:
+            self._apply(step)
         else:
-            # fused at the epoch, kept in the history (a later fix with an earlier epoch replays
-            # it), then every step since replayed on the corrected state
-            self._replay_from(j, ("g", z, R))
+            self._replay_from(j, step)
         self._t_gps_s = self._t_s
         self._rejects = 0
-        return FuseResult(True, "fused", innov, innov_var, ratio)
 
     def _replay_from(self, j: int, step: tuple) -> None:
         """Insert ``step`` at history index ``j`` (the state is the one before record ``j``) and
