@@ -343,3 +343,19 @@ def test_an_attitude_filter_told_the_delay_compares_like_with_like(name):
     diff_not = np.abs(tilt["not told"] - tilt["on time"]).max()
     assert diff_told < 0.5, (diff_told, diff_not)
     assert diff_not > 2 * diff_told + 0.3, (diff_told, diff_not)
+
+
+def test_fly_says_when_the_estimator_is_not_told_the_scenarios_latency(tmp_path):
+    # a scenario with a late receiver flown without --gps-delay: one line on stderr says so
+    # and what would match; told the same delay, nothing is said
+    from quadsitl.cli import main
+
+    sc = tmp_path / "late.toml"
+    sc.write_text('[scenario]\nbase = "thesis"\nduration_s = 2\n[sensors.gps]\nlatency_s = 0.3\n')
+    args = ["fly", "--scenario", str(sc), "--quiet", "--tlog", str(tmp_path / "f.tlog")]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    assert "GPS fixes are 0.3 s old and the estimator is told 0 s (--gps-delay 0.3 would match)" in r.stderr
+    r = CliRunner().invoke(main, args + ["--gps-delay", "0.3"])
+    assert r.exit_code == 0, r.output
+    assert "--gps-delay" not in r.stderr

@@ -201,6 +201,10 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
     from quadsitl.nodes.sim_node import LockstepTimeout
 
     sc = _load_scenario(scenario_name, duration, seed)
+    latency = sc.sensors.gps.latency_s
+    if latency and abs(latency - gps_delay_s) > 1e-9 and not as_json:
+        click.echo(f"quadsitl fly: the scenario's GPS fixes are {latency:g} s old and the estimator is told "
+                   f"{gps_delay_s:g} s (--gps-delay {latency:g} would match)", err=True)
     cfg = build_core_config(attitude, position, declination, gps_accel, params_files, tuning, gyro_cal_s,
                             compass_offsets, gps_delay_s)
     names = list(cfg.attitude)
