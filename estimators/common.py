@@ -364,51 +364,56 @@ class DelayedIntegral:
     short timed history so that the integral over a window ending ``delay_s`` ago can be taken:
     the specific force over the interval a late GPS velocity difference describes
     (docs/position_and_calibration.md, "GPS latency"). :meth:`take` returns the integral and
-    duration from the previous take's end to ``now - delay_s`` (linear interpolation between
-    samples; the oldest kept sample when the window reaches further back than
-    ``delay_s + window_max_s``)."""
+    the time sampled (``add``; ``advance`` lets time pass without a sample, as the undelayed
+    sums do) from the previous take's end to ``now + ahead_s - delay_s``, interpolated
+    between samples; a window longer than ``window_max_s`` starts at the oldest sample kept
+    (``delay_s + window_max_s`` before now)."""
 
     def __init__(self, delay_s: float, window_max_s: float = 5.0):
         from collections import deque
 
         self.delay_s = float(delay_s)
         self.keep_s = self.delay_s + float(window_max_s)
-        self._h = deque([(0.0, 0.0, 0.0, 0.0)])  # (t, integral x, y, z)
+        self._h = deque([(0.0, 0.0, 0.0, 0.0, 0.0)])  # (t, integral x, y, z, time sampled)
         self.t = 0.0
-        self._mark = (0.0, 0.0, 0.0, 0.0)
+        self._mark = self._h[0]
 
     def add(self, v, dt: float) -> None:
-        t, sx, sy, sz = self._h[-1]
-        self.t = t + dt
-        self._h.append((self.t, sx + v[0] * dt, sy + v[1] * dt, sz + v[2] * dt))
-        h = self._h
-        while len(h) > 2 and h[1][0] < self.t - self.keep_s:
-            h.popleft()
+        self._push(v[0] * dt, v[1] * dt, v[2] * dt, dt, dt)
 
     def advance(self, dt: float) -> None:
-        """Time passes without a sample (the integral holds)."""
-        self.add((0.0, 0.0, 0.0), dt)
+        """Time passes without a sample (the integral and the time sampled hold)."""
+        self._push(0.0, 0.0, 0.0, 0.0, dt)
+
+    def _push(self, dx, dy, dz, dw, dt) -> None:
+        t, sx, sy, sz, w = self._h[-1]
+        self.t = t + dt
+        h = self._h
+        h.append((self.t, sx + dx, sy + dy, sz + dz, w + dw))
+        while len(h) > 2 and h[1][0] < self.t - self.keep_s:
+            h.popleft()
 
     def _at(self, te: float) -> tuple:
         h = self._h
         if te <= h[0][0]:
             return h[0]
         for k in range(len(h) - 1, 0, -1):
-            t0 = h[k - 1][0]
-            if t0 <= te:
-                a, b = h[k - 1], h[k]
-                w = (te - t0) / (b[0] - t0) if b[0] > t0 else 1.0
-                return (te, a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]), a[3] + w * (b[3] - a[3]))
+            a = h[k - 1]
+            if a[0] <= te:
+                b = h[k]
+                u = (te - a[0]) / (b[0] - a[0]) if b[0] > a[0] else 1.0
+                return (te,) + tuple(a[i] + u * (b[i] - a[i]) for i in range(1, 5))
         return h[0]
 
-    def take(self) -> tuple:
-        """``((integral x, y, z), duration)`` since the previous take's window end."""
-        e = self._at(max(self.t - self.delay_s, 0.0))
+    def take(self, ahead_s: float = 0.0) -> tuple:
+        """``((integral x, y, z), time sampled)`` from the previous take's window end to
+        ``now + ahead_s - delay_s`` (``ahead_s``: a sample about to be added, not yet in)."""
+        e = self._at(min(max(self.t + ahead_s - self.delay_s, 0.0), self.t))
         m = self._mark
         if m[0] < self._h[0][0]:
             m = self._h[0]
         self._mark = e
-        return (e[1] - m[1], e[2] - m[2], e[3] - m[3]), max(e[0] - m[0], 0.0)
+        return (e[1] - m[1], e[2] - m[2], e[3] - m[3]), max(e[4] - m[4], 0.0)
 
 
 class AveragedGpsGravity:
@@ -433,7 +438,7 @@ class AveragedGpsGravity:
         self.ra_dt = 0.0
         self.age_s = math.inf  # since the last GPS acceleration
         self.down_b = None  # the gravity direction in body axes the last one implied
-        self._delayed = DelayedIntegral(self.delay_s) if self.delay_s > 0.0 else None
+        self._delayed = DelayedIntegral(self.delay_s, max(5.0, self.timeout_s)) if self.delay_s > 0.0 else None
 
     def active(self, accel_ref, dt: float) -> bool:
         """Whether this sample is in GPS mode (a GPS acceleration now or within the timeout)."""

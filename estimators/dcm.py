@@ -344,7 +344,7 @@ class DcmFilter(StreamingAttitudeFilter):
         super().__init__(DcmParams() if params is None else params, q0)
         p = self.params
         # gps_delay_s: the earth-frame specific force as a timed integral, for late GPS accelerations
-        self._delayed = DelayedIntegral(p.gps_delay_s) if p.gps_delay_s > 0.0 and p.gps_accel_average else None
+        self._delayed = self._new_delayed() if p.gps_delay_s > 0.0 and p.gps_accel_average else None
 
     def _set_attitude(self, q_nb) -> None:
         s = self._state
@@ -352,18 +352,29 @@ class DcmFilter(StreamingAttitudeFilter):
 
     def _step(self, gyro, accel, mag, dt, accel_ref) -> int:
         d = self._delayed
-        window = d.take() if d is not None and accel_ref is not None else None
+        window = None
+        if d is not None and accel_ref is not None:
+            window = d.take(ahead_s=dt)  # to this sample's time minus the delay
+            if window[1] <= 0.0:
+                window = None  # nothing sampled yet (the first fix): dcm_step's own sum, this sample
         self._state, ev = dcm_step(self.params, self._state, gyro, accel, mag, dt, accel_ref, window)
         if d is not None:
             s = self._state
-            if accel is not None and s.gps_age < self.params.gps_timeout_s:
-                r = s.R  # the attitude dcm_step integrated this sample's specific force with
-                d.add((r[0] * accel[0] + r[1] * accel[1] + r[2] * accel[2],
-                       r[3] * accel[0] + r[4] * accel[1] + r[5] * accel[2],
-                       r[6] * accel[0] + r[7] * accel[1] + r[8] * accel[2]), dt)
-            else:
-                d.advance(dt)
+            if s.gps_age < self.params.gps_timeout_s:  # in GPS mode, as dcm_step's own sum
+                if accel is not None:
+                    r = s.R  # the attitude dcm_step integrated this sample's specific force with
+                    d.add((r[0] * accel[0] + r[1] * accel[1] + r[2] * accel[2],
+                           r[3] * accel[0] + r[4] * accel[1] + r[5] * accel[2],
+                           r[6] * accel[0] + r[7] * accel[1] + r[8] * accel[2]), dt)
+                else:
+                    d.advance(dt)
+            elif d.t > 0.0:
+                self._delayed = self._new_delayed()  # GPS mode over: the next window starts afresh
         return ev
+
+    def _new_delayed(self):
+        p = self.params
+        return DelayedIntegral(p.gps_delay_s, max(5.0, p.gps_timeout_s))
 
     def _down_b(self) -> tuple:
         return self._state.R[6:9]

@@ -114,9 +114,17 @@ def params_with_gps_accel(params: dict, names, on: bool = True) -> dict:
     where a filter has no entry): what "give the filters the GPS acceleration" means."""
     out = dict(params)
     for n in names:
-        cls = ATTITUDE_FILTERS[n][0]
-        out[n] = dataclasses.replace(out.get(n, cls()), use_gps_accel=on)
+        out[n] = dataclasses.replace(out.get(n, _params_class(n)()), use_gps_accel=on)
     return out
+
+
+def _params_class(name: str):
+    """The params dataclass of filter ``name``; ValueError naming the choices otherwise."""
+    entry = ATTITUDE_FILTERS.get(name) or POSITION_FILTERS.get(name)
+    if entry is None:
+        raise ValueError(f"unknown filter {name!r}: expected one of {sorted(ATTITUDE_FILTERS)} "
+                         f"or {sorted(POSITION_FILTERS)}")
+    return entry[0]
 
 
 def params_with_gps_delay(params: dict, position: str, delay_s: float, attitude=()) -> dict:
@@ -127,8 +135,7 @@ def params_with_gps_delay(params: dict, position: str, delay_s: float, attitude=
     out = dict(params)
     if delay_s:
         for name in (position, *attitude):
-            cls = (POSITION_FILTERS.get(name) or ATTITUDE_FILTERS[name])[0]
-            out[name] = dataclasses.replace(out.get(name, cls()), gps_delay_s=float(delay_s))
+            out[name] = dataclasses.replace(out.get(name, _params_class(name)()), gps_delay_s=float(delay_s))
     return out
 
 

@@ -264,16 +264,98 @@ def test_a_late_receiver_flight_replays_bit_for_bit_only_with_the_same_delay(tmp
     assert all(c["differing"] == 0 for key, c in per.items() if "ATTITUDE" in key)
 
 
-def test_cli_passes_the_delay_to_the_position_filter():
+def test_cli_passes_the_delay_to_the_position_and_attitude_filters():
     from quadsitl.commands.estimate import build_core_config
 
-    cfg = build_core_config("dcm", "ardupilot", "2.5", False, tuning="defaults", gps_delay_s=0.25)
-    assert cfg.params["ardupilot"].gps_delay_s == 0.25
+    for tuning in ("defaults", "flight"):
+        cfg = build_core_config("dcm,madgwick,suh,ferrarese", "ardupilot", "2.5", False, tuning=tuning,
+                                gps_delay_s=0.25)
+        assert all(cfg.params[n].gps_delay_s == 0.25 for n in ("ardupilot", "dcm", "madgwick", "suh", "ferrarese"))
     cfg = build_core_config("dcm", "kalman", "2.5", False, tuning="defaults")
-    assert "kalman" not in cfg.params
+    assert "kalman" not in cfg.params and "dcm" not in cfg.params
+
+
+def test_replay_refuses_an_unknown_filter_with_a_delay_cleanly(tmp_path):
+    from quadsitl.cli import main
+
+    f = tmp_path / "x.tlog"
+    f.write_bytes(b"")
+    r = CliRunner().invoke(main, ["replay", str(f), "--attitude", "foo", "--gps-delay", "0.3", "--quiet"])
+    assert r.exit_code == 2 and "unknown filter 'foo'" in r.stderr, r.output
 
 
 # ----------------------------------------------------------------------------- attitude filters
+
+
+def test_delayed_integral_edges():
+    # irregular take intervals and a delay off the sample grid: each window is the exact
+    # integral of a piecewise-constant input (interpolated inside a sample), the windows tile
+    # time; time without a sample (advance) is in the window but not in the time sampled; the
+    # first take before delay_s has passed is empty; a window longer than window_max_s starts
+    # at the oldest sample kept (delay + window_max before now).
+    from estimators.common import DelayedIntegral
+
+    dt, d = 0.004, 0.1234
+    di = DelayedIntegral(d, window_max_s=2.0)
+    assert di.take() == ((0.0, 0.0, 0.0), 0.0)
+    vals, ends, last = [], [], 0.0
+    rng = np.random.default_rng(SEED)
+    for k in range(1, 1501):
+        v = float(rng.normal())
+        if k % 7 == 0:
+            di.advance(dt)
+            vals.append(None)
+        else:
+            di.add((v, 0.0, 1.0), dt)
+            vals.append(v)
+        if k in (200, 375, 700, 1000, 1325):  # 0.8, 0.7, 1.3, 1.2, 1.3 s apart
+            (sx, _, sz), sampled = di.take()
+            t1 = k * dt - d
+            ref = ref_w = 0.0
+            for i, vi in enumerate(vals):  # sample i covers [i dt, (i + 1) dt]
+                lo, hi = max(i * dt, last), min((i + 1) * dt, t1)
+                if hi > lo and vi is not None:
+                    ref += vi * (hi - lo)
+                    ref_w += hi - lo
+            assert sx == pytest.approx(ref, abs=1e-12) and sampled == pytest.approx(ref_w, abs=1e-12)
+            assert sz == pytest.approx(sampled, abs=1e-12)
+            ends.append(t1)
+            last = t1
+    # 4 s without a take, then one: the window is clamped to window_max_s = 2 s
+    for _ in range(1000):
+        di.add((1.0, 0.0, 0.0), dt)
+    (sx, _, _), sampled = di.take()
+    assert sampled == pytest.approx(2.0, abs=dt) and sx == pytest.approx(sampled, abs=1e-9)
+
+
+def test_dcm_told_a_delay_counts_no_false_free_fall_across_a_gps_gap():
+    # GIVEN a flight whose GPS accelerations stop for 6 s (beyond the 2.5 s timeout) and resume:
+    # THEN DCM told a delay counts exactly the free-fall events the prompt DCM counts (none:
+    # the vehicle never falls), at the first fix and after the gap alike (an empty window is not
+    # a free fall: the first window after a start or a gap is this sample's alone, as without
+    # a delay)
+    from helpers_kalman import simulate
+
+    from estimators.dcm import DcmFilter, DcmParams
+
+    dt = 0.004
+    n = int(20 / dt)
+    rng = np.random.default_rng(SEED)
+    q_true = np.array([1.0, 0.0, 0.0, 0.0])
+    q, gyro, accel, mag = simulate(np.zeros((n, 3)), q_true, dt, rng, gyro_var=1e-6, accel_var=1e-4,
+                                   mag_std=0.001, mag_every=32)
+    fixes = [k for k in range(250, n, 250) if not (6.0 <= k * dt < 12.0)]
+    counts = {}
+    for told in (0.0, 0.3):
+        f = DcmFilter(DcmParams(gps_delay_s=told), q0=q_true)
+        shift = int(round(told / dt))
+        arrive = {k + shift for k in fixes}
+        for k in range(n):
+            m = None if np.isnan(mag[k, 0]) else mag[k]
+            f.update(gyro[k], accel[k], m, dt, np.zeros(3) if k in arrive else None)
+        counts[told] = dict(f.counters)
+        assert np.degrees(F.quat_angle(f.q_nb, q[-1])) < 1.0
+    assert counts[0.3]["freefall"] == counts[0.0]["freefall"] == 0, counts
 
 
 def test_delayed_integral_takes_contiguous_windows_of_the_integral():
