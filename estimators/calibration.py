@@ -303,6 +303,38 @@ def hard_iron_least_squares(mag_b) -> tuple:
     return b, math.sqrt(h2) if h2 > 0.0 else float("nan"), spread
 
 
+def ellipsoid_fit(mag_b) -> tuple:
+    """Hard and soft iron from readings on an ellipsoid, ``|M (m_k - c)| = R`` (eq. 3.33 with
+    ``M = (I + D)`` up to scale, ``c = (I + D)^-1 b``): the algebraic least-squares quadric
+    ``m' A m + 2 v' m = 1`` (9 unknowns, on readings divided by their RMS magnitude), centre
+    ``c = -A^-1 v``, ``M`` the symmetric square root of ``A / (1 + c' A c)`` normalised to
+    ``det M = 1`` (the dance cannot tell the soft iron's overall scale from the field's
+    strength). Returns ``(c, M, R)`` in the readings' unit; ValueError when the quadric is not an
+    ellipsoid (readings that do not span the sphere)."""
+    m = np.asarray(mag_b, float).reshape(-1, 3)
+    if m.shape[0] < 9:
+        raise ValueError(f"mag_b: expected at least 9 readings, got {m.shape[0]}")
+    s = float(np.sqrt(np.mean(np.einsum("ij,ij->i", m, m))))
+    if not (math.isfinite(s) and s > 0.0):
+        raise ValueError("mag_b: readings of zero or non-finite magnitude")
+    u = m / s
+    x, y, z = u[:, 0], u[:, 1], u[:, 2]
+    a = np.column_stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, 2 * x, 2 * y, 2 * z])
+    p = np.linalg.lstsq(a, np.ones(len(u)), rcond=None)[0]
+    A = np.array([[p[0], p[3], p[4]], [p[3], p[1], p[5]], [p[4], p[5], p[2]]])
+    try:
+        c = -np.linalg.solve(A, p[6:9])
+    except np.linalg.LinAlgError:
+        raise ValueError("mag_b: the readings do not determine an ellipsoid") from None
+    k = 1.0 + float(c @ A @ c)
+    w, V = np.linalg.eigh(A / k) if k > 0.0 else (np.array([-1.0]), None)
+    if not np.all(w > 0.0):
+        raise ValueError("mag_b: the fitted quadric is not an ellipsoid (the readings do not span the sphere)")
+    m_unit = (V * np.sqrt(w)) @ V.T  # |m_unit (u - c)| = 1
+    g = float(np.prod(np.sqrt(w))) ** (1.0 / 3.0)  # det(m_unit)^(1/3)
+    return c * s, m_unit / g, s / g
+
+
 def hard_iron_known_norm(mag_b, field_norm: float, noise_std: float, b0=None, prior_std: float | None = None,
                          max_iter: int = 20) -> tuple:
     """Hard iron from readings ``m_k = R_k H + b + eps`` when |H| is known (the IGRF intensity,

@@ -168,6 +168,10 @@ class CoreConfig:
     reading; quadsitl.compass_cal), None = none: 'crassidis' starts its EKF there on the first
     reading, with ``mag_offsets_sigma_t`` (T, 1-sigma per axis) as its start covariance;
     'premerlani' starts learning from it; 'none' subtracts it.
+    ``mag_soft_iron_m``: a pre-flight soft-iron correction M (3x3 rows, symmetric, with
+    ``mag_offsets_t``; quadsitl.compass_cal ``soft_iron=True``): the calibrated reading is
+    ``M (m - mag_offsets_t)``; 'crassidis' starts its EKF at ``D = M - I``, ``b = M
+    mag_offsets_t`` and holds D there; 'premerlani' refuses it.
     ``mag_heading_realign``: when the in-flight calibration starts, turn every filter's heading
     onto the first calibrated reading (and, where its ``release_bias_on_realign`` parameter
     says so, release its body-z gyro bias; docs/kalman_attitude.md 1.11)."""
@@ -190,6 +194,7 @@ class CoreConfig:
     mag_offsets_t: tuple | None = None
     mag_offsets_sigma_t: float = MAG_PREFLIGHT_SIGMA_T
     mag_heading_realign: bool = True
+    mag_soft_iron_m: tuple | None = None
 
     def __post_init__(self):
         off = self.mag_offsets_t
@@ -203,6 +208,18 @@ class CoreConfig:
                 raise ValueError(f"mag_offsets_t: expected None or 3 finite numbers of magnitude < "
                                  f"{MAG_OFFSETS_MAX_T:g} T, got {off!r}")
             object.__setattr__(self, "mag_offsets_t", tuple(float(v) for v in vals))
+        if self.mag_soft_iron_m is not None:
+            from quadsitl.compass_cal import check_soft_iron
+
+            try:
+                object.__setattr__(self, "mag_soft_iron_m", check_soft_iron(self.mag_soft_iron_m))
+            except ValueError as exc:
+                raise ValueError(f"mag_soft_iron_m: {exc}") from None
+            if self.mag_offsets_t is None:
+                raise ValueError("mag_soft_iron_m: needs mag_offsets_t (the fit's centre) too")
+            if self.mag_calibration == "premerlani":
+                raise ValueError("mag_soft_iron_m: the 'premerlani' offset learner has no soft iron; use "
+                                 "'crassidis' or 'none'")
         sig = self.mag_offsets_sigma_t
         if not (isinstance(sig, (int, float)) and not isinstance(sig, bool) and 1e-10 <= sig <= 1e-5):
             raise ValueError(f"mag_offsets_sigma_t: expected a number in [1e-10, 1e-05] T, got {sig!r}")
@@ -395,15 +412,23 @@ class EstimatorCore:
         off = self.config.mag_offsets_t
         if not np.all(np.isfinite(m)):
             return mag_b
+        soft = self.config.mag_soft_iron_m
         if kind == "none":
-            return mag_b if off is None else m - np.asarray(off)
+            if off is None:
+                return mag_b
+            return m - np.asarray(off) if soft is None else np.asarray(soft) @ (m - np.asarray(off))
         if self.mag_calibrator is None:
             if kind == "premerlani":
                 self.mag_calibrator = MagOffsetLearner(offsets0=off)
             elif off is not None:
                 # a calibrated vehicle: the EKF starts at the pre-flight fit, no waiting for spread
                 self._mag_p0_bias = self.config.mag_offsets_sigma_t
-                self.mag_calibrator = self._crassidis(bias0=np.asarray(off), p0_bias=self._mag_p0_bias)
+                if soft is None:
+                    self.mag_calibrator = self._crassidis(bias0=np.asarray(off), p0_bias=self._mag_p0_bias)
+                else:  # its model (I + D) m - b = M (m - off): D = M - I, b = M off
+                    M = np.asarray(soft)
+                    self.mag_calibrator = self._crassidis(bias0=M @ np.asarray(off), soft_iron0=M - np.eye(3),
+                                                          p0_bias=self._mag_p0_bias)
             else:
                 self._crassidis_start(m)
                 if self.mag_calibrator is None:

@@ -18,7 +18,10 @@ squares on |m|^2 = 2 m.b + c).
 Prints the offsets b (uT, body FRD, SUBTRACTED from a raw reading: CoreConfig.mag_offsets_t),
 ArduPilot's COMPASS_OFS_X/Y/Z (milligauss, ADDED to the raw reading: -b / 0.1 uT), the fit's
 residual RMS (uT), its predicted 1-sigma per axis (uT), the fitted field norm (uT) and the number
-of readings. The soft iron is not fitted (COMPASS_DIA_* = 1, COMPASS_ODI_* = 0)."""
+of readings. The soft iron is not fitted (COMPASS_DIA_* = 1, COMPASS_ODI_* = 0) unless
+--soft-iron: then an ellipsoid is fitted and the calibrated reading is M (raw - b), M symmetric
+with determinant 1 (ArduPilot's COMPASS_DIA/ODI; the dance cannot tell the soft iron's overall
+scale from the field's strength)."""
 
 
 @click.command(name="compass-cal", help=HELP)
@@ -31,17 +34,19 @@ of readings. The soft iron is not fitted (COMPASS_DIA_* = 1, COMPASS_ODI_* = 0).
                    "for the thesis's HMR3300).")
 @click.option("--refine/--no-refine", default=False, show_default=True,
               help="After the least squares, one pass of the Crassidis-Lai-Harman EKF (hard iron only).")
+@click.option("--soft-iron/--no-soft-iron", default=False, show_default=True,
+              help="Fit hard and soft iron (an ellipsoid) instead of the hard iron alone.")
 @click.option("--out", "out_path", type=click.Path(dir_okay=False, writable=True), default=None,
               help="Also write a TOML params file: COMPASS_OFS_X/Y/Z (mG), COMPASS_DIA/ODI_*, and "
                    "[quadsitl] mag_offsets_t (T).  [default: none]")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON (SI units).")
-def command(scenario_name, seed, duration, refine, out_path, as_json):
+def command(scenario_name, seed, duration, refine, soft_iron, out_path, as_json):
     from quadsitl.cli import _load_scenario
     from quadsitl.compass_cal import calibrate_scenario, params_toml
 
     sc = _load_scenario(scenario_name, None, seed)
     try:
-        cal = calibrate_scenario(sc, duration_s=duration, refine=refine)
+        cal = calibrate_scenario(sc, duration_s=duration, refine=refine, soft_iron=soft_iron)
     except ValueError as exc:
         click.echo(f"quadsitl compass-cal: calibration failed: {exc}", err=True)
         sys.exit(1)
@@ -53,7 +58,8 @@ def command(scenario_name, seed, duration, refine, out_path, as_json):
         doc = {"scenario": sc.name, "seed": int(sc.seed), "dance_s": duration, "method": cal.method,
                "offsets_b_t": list(cal.offsets_b), "sigma_offsets_t": list(cal.sigma_offsets_t),
                "residual_t": cal.residual_t, "field_norm_t": cal.field_norm_t, "n_readings": cal.n_readings,
-               "ardupilot": cal.ardupilot_params()}
+               "ardupilot": cal.ardupilot_params(),
+               "soft_iron_m": None if cal.soft_iron_m is None else [list(r) for r in cal.soft_iron_m]}
         click.echo(json.dumps(doc, indent=2, sort_keys=True))
     else:
         ut = 1e6
@@ -63,6 +69,6 @@ def command(scenario_name, seed, duration, refine, out_path, as_json):
         click.echo("predicted 1-sigma (uT):           " + " ".join(f"{v * ut:.4f}" for v in cal.sigma_offsets_t))
         click.echo(f"fit residual RMS {cal.residual_t * ut:.4f} uT, field norm {cal.field_norm_t * ut:.3f} uT")
         for k, v in cal.ardupilot_params().items():
-            click.echo(f"{k} {v:.1f}")
+            click.echo(f"{k} {v:.1f}" if k.startswith("COMPASS_OFS") else f"{k} {v:.5f}")
         if out_path is not None:
             click.echo(f"written: {out_path}")

@@ -42,8 +42,9 @@ def core_options(f):
     f = click.option("--compass-offsets", "compass_offsets", type=click.Path(exists=True, dir_okay=False),
                      default=None,
                      help="Pre-flight compass calibration: a file written by `quadsitl compass-cal --out` "
-                          "(or any TOML with COMPASS_OFS_X/Y/Z, milligauss, ArduPilot's sign); the "
-                          "magnetometer calibration starts from it. [default: none, learnt in flight]")(f)
+                          "(or any TOML with COMPASS_OFS_X/Y/Z, milligauss, ArduPilot's sign, and optionally "
+                          "COMPASS_DIA/ODI_* for soft iron); the magnetometer calibration starts from it. "
+                          "[default: none, learnt in flight]")(f)
     f = click.option("--gyro-cal", "gyro_cal_s", type=click.FloatRange(0.0, 600.0), default=2.0, show_default=True,
                      help="At most this many seconds of at-rest gyro calibration from the first frame "
                           "(running means, thesis section 1.1); the window closes as soon as the vehicle "
@@ -97,12 +98,12 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
 
     params = dict(FLIGHT_PARAMS) if tuning == "flight" else {}
     params.update(load_params(params_files))
-    offsets = None
+    offsets = soft = None
     if compass_offsets is not None:
-        from quadsitl.compass_cal import read_offsets_toml
+        from quadsitl.compass_cal import read_calibration_toml
 
         try:
-            offsets = tuple(read_offsets_toml(compass_offsets))
+            offsets, soft = read_calibration_toml(compass_offsets)
         except (ValueError, KeyError, OSError) as exc:
             click.echo(f"quadsitl: --compass-offsets {compass_offsets}: {exc}", err=True)
             sys.exit(2)
@@ -118,7 +119,8 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
             params = params_with_gps_accel(params, names)
         return CoreConfig(attitude=names, position=position,
                           declination_deg=parse_declination(declination), gps_accel=gps_accel,
-                          params=params, rest_calibration_s=gyro_cal_s, mag_offsets_t=offsets)
+                          params=params, rest_calibration_s=gyro_cal_s, mag_offsets_t=offsets,
+                          mag_soft_iron_m=soft)
     except click.BadParameter as exc:
         click.echo(f"quadsitl: {exc.format_message()}", err=True)
         sys.exit(2)

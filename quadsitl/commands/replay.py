@@ -66,11 +66,11 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
 
         params = dict(FLIGHT_PARAMS) if tuning == "flight" else {}
         params.update(load_params(params_files))
-        offsets = None
+        offsets = soft = None
         if compass_offsets is not None:
-            from quadsitl.compass_cal import read_offsets_toml
+            from quadsitl.compass_cal import read_calibration_toml
 
-            offsets = tuple(read_offsets_toml(compass_offsets))
+            offsets, soft = read_calibration_toml(compass_offsets)
         if gps_accel:
             from quadsitl.estimation import params_with_gps_accel
 
@@ -79,7 +79,8 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
 
         params = params_with_gps_delay(params, position, gps_delay_s, _names(attitude))
         cfg = CoreConfig(attitude=_names(attitude), position=position, declination_deg=declination_deg,
-                         params=params, gps_accel=gps_accel, rest_calibration_s=gyro_cal_s, mag_offsets_t=offsets)
+                         params=params, gps_accel=gps_accel, rest_calibration_s=gyro_cal_s, mag_offsets_t=offsets,
+                         mag_soft_iron_m=soft)
     except ValueError as exc:
         click.echo(f"quadsitl replay: {exc}", err=True)
         sys.exit(2)
