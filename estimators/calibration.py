@@ -309,7 +309,10 @@ def ellipsoid_fit(mag_b) -> tuple:
     ``m' A m + 2 v' m = 1`` (9 unknowns, on readings divided by their RMS magnitude), centre
     ``c = -A^-1 v``, ``M`` the symmetric square root of ``A / (1 + c' A c)`` normalised to
     ``det M = 1`` (the dance cannot tell the soft iron's overall scale from the field's
-    strength). Returns ``(c, M, R)`` in the readings' unit; ValueError when the quadric is not an
+    strength). Returns ``(c, M, R, sigma_c)`` in the readings' unit, ``sigma_c`` the centre's
+    1-sigma per axis: the least squares' covariance ``s^2 (a'a)^-1`` (s^2 from its residual)
+    carried through ``c(p)`` by its Jacobian (finite differences). It grows fast as the readings
+    cover less of the sphere (a half sphere: ~20x). ValueError when the quadric is not an
     ellipsoid (readings that do not span the sphere)."""
     m = np.asarray(mag_b, float).reshape(-1, 3)
     if m.shape[0] < 9:
@@ -321,18 +324,31 @@ def ellipsoid_fit(mag_b) -> tuple:
     x, y, z = u[:, 0], u[:, 1], u[:, 2]
     a = np.column_stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, 2 * x, 2 * y, 2 * z])
     p = np.linalg.lstsq(a, np.ones(len(u)), rcond=None)[0]
-    A = np.array([[p[0], p[3], p[4]], [p[3], p[1], p[5]], [p[4], p[5], p[2]]])
+
+    def quadric(q):
+        return np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
+
+    A = quadric(p)
     try:
         c = -np.linalg.solve(A, p[6:9])
+        e = np.ones(len(u)) - a @ p
+        cov_p = float(e @ e) / max(len(u) - 9, 1) * np.linalg.inv(a.T @ a)
     except np.linalg.LinAlgError:
         raise ValueError("mag_b: the readings do not determine an ellipsoid") from None
+    J = np.empty((3, 9))
+    for i in range(9):
+        h = 1e-7 * max(abs(p[i]), 1e-3)
+        q = p.copy()
+        q[i] += h
+        J[:, i] = (-np.linalg.solve(quadric(q), q[6:9]) - c) / h
+    sigma_c = np.sqrt(np.maximum(np.diag(J @ cov_p @ J.T), 0.0)) * s
     k = 1.0 + float(c @ A @ c)
     w, V = np.linalg.eigh(A / k) if k > 0.0 else (np.array([-1.0]), None)
     if not np.all(w > 0.0):
         raise ValueError("mag_b: the fitted quadric is not an ellipsoid (the readings do not span the sphere)")
     m_unit = (V * np.sqrt(w)) @ V.T  # |m_unit (u - c)| = 1
     g = float(np.prod(np.sqrt(w))) ** (1.0 / 3.0)  # det(m_unit)^(1/3)
-    return c * s, m_unit / g, s / g
+    return c * s, m_unit / g, s / g, sigma_c
 
 
 def hard_iron_known_norm(mag_b, field_norm: float, noise_std: float, b0=None, prior_std: float | None = None,

@@ -28,6 +28,11 @@ OFFSETS_MAX_T = 1e-4  # |b| above this is not a hard iron (twice the earth's str
 # readings whose smallest per-direction std is below this fraction of their RMS magnitude do not
 # pin b down (a dance over the sphere gives |H| / sqrt(3) / |H + b| ~ 0.5; one attitude ~ noise)
 MIN_SPREAD_FRACTION = 0.05
+# the soft-iron (ellipsoid) fit needs the whole sphere: on part of it the algebraic fit is
+# biased far beyond its own sigma (a hemisphere: 232 nT off against a propagated 77 nT; a 30 %
+# cap: 4.9 uT off, M 4 % wrong, with a residual that looks perfect). Its readings' mean unit
+# direction about the fitted centre is ~0 on a dance (0.0003-0.016), 0.5 on a hemisphere.
+MAX_SOFT_IRON_MEAN_DIRECTION = 0.2
 
 
 @dataclass(frozen=True)
@@ -36,7 +41,8 @@ class CompassCalibration:
     ``|m_k - b| - |H|`` (T; for isotropic noise it estimates the per-axis noise sigma);
     ``n_readings``; ``field_norm_t`` the fitted |H| (T); ``spread_t`` the smallest per-direction
     standard deviation of the readings (T); ``sigma_offsets_t`` the fit's predicted 1-sigma per
-    axis (T), from the residual and the readings' geometry (the hard-iron-only figure); ``method``
+    axis (T), from the residual and the readings' geometry (for the ellipsoid fit its own
+    least squares' covariance, valid on a full sphere, which it requires); ``method``
     'lsq', 'lsq+crassidis' or 'ellipsoid'; ``soft_iron_m`` the symmetric soft-iron correction M
     (det 1; rows) of ``M (m - b)``, None when not fitted."""
 
@@ -126,13 +132,18 @@ def calibrate_readings(mag_b, refine: bool = False, soft_iron: bool = False) -> 
     sigma = _predicted_sigma(m, h, max(res, 1e-12))
     method = "lsq"
     if soft_iron:
-        c, M, r = ellipsoid_fit(m)
+        c, M, r, sigma_c = ellipsoid_fit(m)
+        u = (m - c) / np.linalg.norm(m - c, axis=1)[:, None]
+        mean_dir = float(np.linalg.norm(u.mean(axis=0)))
+        if mean_dir > MAX_SOFT_IRON_MEAN_DIRECTION:
+            raise ValueError(f"mag_b: the readings cover too little of the sphere for a soft-iron fit (their mean "
+                             f"direction about the centre is {mean_dir:.2f}, above {MAX_SOFT_IRON_MEAN_DIRECTION}; a "
+                             f"full dance gives ~0); fit the hard iron alone")
         res_e = float(np.sqrt(np.mean((np.linalg.norm((m - c) @ M.T, axis=1) - r) ** 2)))
         if float(np.linalg.norm(c)) >= OFFSETS_MAX_T:
             raise ValueError(f"fit: hard iron of {np.linalg.norm(c):.3g} T is not credible (>= {OFFSETS_MAX_T:g} T)")
         return CompassCalibration(offsets_b=tuple(c), residual_t=res_e, n_readings=int(m.shape[0]),
-                                  field_norm_t=float(r), spread_t=float(spread),
-                                  sigma_offsets_t=tuple(_predicted_sigma(m, r, max(res_e, 1e-12))),
+                                  field_norm_t=float(r), spread_t=float(spread), sigma_offsets_t=tuple(sigma_c),
                                   method="ellipsoid", soft_iron_m=tuple(map(tuple, M)))
     if refine:
         ekf = CrassidisMagCalibrator(h, max(res, 1e-10), bias0=b, p0_bias=float(np.max(sigma)) * 3.0,
@@ -195,7 +206,10 @@ def read_calibration_toml(path) -> tuple:
     m = None
     if "mag_soft_iron_m" in q:
         m = q["mag_soft_iron_m"]
-    elif all(f"COMPASS_{k}_{a}" in d for k in ("DIA", "ODI") for a in "XYZ"):
+    elif any(f"COMPASS_{k}_{a}" in d for k in ("DIA", "ODI") for a in "XYZ"):
+        missing = [f"COMPASS_{k}_{a}" for k in ("DIA", "ODI") for a in "XYZ" if f"COMPASS_{k}_{a}" not in d]
+        if missing:
+            raise ValueError(f"{path}: a soft-iron matrix needs all six COMPASS_DIA/ODI_X/Y/Z; missing {missing}")
         g = {f"{k}{a}": float(d[f"COMPASS_{k}_{a}"]) for k in ("DIA", "ODI") for a in "XYZ"}
         m = [[g["DIAX"], g["ODIX"], g["ODIY"]], [g["ODIX"], g["DIAY"], g["ODIZ"]], [g["ODIY"], g["ODIZ"], g["DIAZ"]]]
         if np.allclose(m, np.eye(3), rtol=0.0, atol=1e-12):

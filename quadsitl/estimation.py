@@ -465,9 +465,13 @@ class EstimatorCore:
 
     @property
     def mag_offsets_b(self) -> np.ndarray:
-        """The hard iron in force (T, body FRD, subtracted): the running calibration's estimate,
-        else the pre-flight offsets, else zero."""
+        """The hard iron in force (T, body FRD, subtracted from the raw reading, ArduPilot's
+        -COMPASS_OFS): the running calibration's estimate, else the pre-flight offsets, else
+        zero. For the Crassidis EKF, whose model is ``(I + D) m - b``, that is the centre
+        ``(I + D)^-1 b`` (b itself only while D = 0)."""
         cal = self.mag_calibrator
+        if isinstance(cal, CrassidisMagCalibrator):
+            return np.linalg.solve(np.eye(3) + cal.soft_iron_D, cal.bias_b)
         for attr in ("bias_b", "offsets_b"):
             if cal is not None and hasattr(cal, attr):
                 return np.asarray(getattr(cal, attr), dtype=float).copy()

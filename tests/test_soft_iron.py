@@ -36,20 +36,37 @@ def test_ellipsoid_fit_recovers_the_soft_and_hard_iron():
     # GIVEN 600 readings over the sphere with the iris preset's soft iron, a 19 uT hard iron and
     # 0.1 uT of noise. THEN the fit returns, with M normalised to det 1 (the overall scale is the
     # field's): M = (I + D) / det(I + D)^(1/3) to 1e-3 (the noise over the field, 2e-3, over
-    # sqrt(N / 9 unknowns) ~ 8: 3e-4, with a 3x margin); the centre (I + D)^-1 b to 50 nT (about
-    # 5 sqrt(3) sigma / sqrt(N)); the radius |H| / det^(1/3) to 0.1 %; and a residual of the
-    # radial noise, 0.1 uT to 10 %.
+    # sqrt(N / 9 unknowns) ~ 8: 3e-4, with a 3x margin); the centre (I + D)^-1 b within 5 of
+    # the fit's own propagated 1-sigma on every axis, that sigma near the hard-iron fit's
+    # sqrt(3) sigma / sqrt(N) = 7 nT (within a factor 2); the radius |H| / det^(1/3) to 0.1 %;
+    # and a residual of the radial noise, 0.1 uT to 10 %.
     b = np.array([10.0, -5.0, 15.0]) * UT
     m, h = _readings(600, D_IRIS, b, 0.1 * UT, 1)
-    c, M, r = ellipsoid_fit(m)
+    c, M, r, sigma_c = ellipsoid_fit(m)
     g = np.linalg.det(np.eye(3) + D_IRIS) ** (1 / 3)
     assert np.abs(M - (np.eye(3) + D_IRIS) / g).max() < 1e-3
     assert np.linalg.det(M) == pytest.approx(1.0, abs=1e-12)
     np.testing.assert_allclose(M, M.T, atol=1e-15)
-    assert np.abs(c - np.linalg.solve(np.eye(3) + D_IRIS, b)).max() < 50e-9
+    assert np.all(np.abs(c - np.linalg.solve(np.eye(3) + D_IRIS, b)) < 5 * sigma_c)
+    assert np.all((sigma_c > 3.5e-9) & (sigma_c < 14e-9)), sigma_c
     assert r == pytest.approx(h / g, rel=1e-3)
     res = np.sqrt(np.mean((np.linalg.norm((m - c) @ M.T, axis=1) - r) ** 2))
     assert res == pytest.approx(0.1 * UT, rel=0.1)
+
+
+def test_soft_iron_fit_refuses_readings_on_part_of_the_sphere():
+    # a hemisphere of attitudes: the algebraic fit is biased far beyond its sigma there, so the
+    # calibration refuses it rather than write a plausible-looking wrong M
+    from quadsitl.compass_cal import calibrate_readings
+
+    H = np.array([22.9, 1.0, 41.1]) * UT
+    R = Rotation.random(20000, random_state=5).as_matrix()
+    x = np.einsum("kji,j->ki", R, H)
+    x = x[x[:, 2] > 0.0][:3000]
+    m = np.linalg.solve(np.eye(3) + D_IRIS, (x + np.random.default_rng(5).normal(0, 0.3 * UT, x.shape)).T).T
+    with pytest.raises(ValueError, match="too little of the sphere"):
+        calibrate_readings(m, soft_iron=True)
+    assert calibrate_readings(m).method == "lsq"  # the hard iron alone is still fitted
 
 
 def test_ellipsoid_fit_refuses_readings_that_are_not_on_an_ellipsoid():
@@ -100,6 +117,10 @@ def test_soft_iron_round_trips_through_the_params_file(tmp_path, iris_cal):
     off2, M2 = read_calibration_toml(ap)
     np.testing.assert_allclose(off2, soft.offsets_b, rtol=1e-9)
     np.testing.assert_allclose(M2, soft.soft_iron_m, atol=1e-12)
+    partial = tmp_path / "partial.toml"
+    partial.write_text("COMPASS_OFS_X = 1.0\nCOMPASS_OFS_Y = 2.0\nCOMPASS_OFS_Z = 3.0\nCOMPASS_DIA_X = 1.01\n")
+    with pytest.raises(ValueError, match="all six"):
+        read_calibration_toml(partial)
     unit = tmp_path / "unit.toml"
     unit.write_text("COMPASS_OFS_X = 1.0\nCOMPASS_OFS_Y = 2.0\nCOMPASS_OFS_Z = 3.0\n"
                     + "".join(f"COMPASS_DIA_{a} = 1.0\nCOMPASS_ODI_{a} = 0.0\n" for a in "XYZ"))
@@ -133,11 +154,17 @@ def test_core_applies_m_to_the_offset_reading():
     for kind in ("none", "crassidis"):
         core = EstimatorCore(CoreConfig(attitude=("dcm",), mag_calibration=kind, mag_offsets_t=tuple(off),
                                         mag_soft_iron_m=tuple(map(tuple, M)), declination_deg=2.5))
-        got = core._calibrated_mag(m)
-        np.testing.assert_allclose(got, M @ (m - off), rtol=0, atol=1e-15)
-        core.process(imu, MagSample(t_s=0.004, mag_b=m), None, None)
-        if kind == "crassidis":
-            np.testing.assert_allclose(core.mag_calibrator.soft_iron_D, M - np.eye(3), atol=1e-12)
+        if kind == "none":
+            np.testing.assert_allclose(core._calibrated_mag(m), M @ (m - off), rtol=0, atol=1e-15)
+            continue
+        core.process(imu, MagSample(t_s=0.004, mag_b=m), None, None)  # builds the EKF on the first reading
+        cal = core.mag_calibrator
+        # its start, before any reading could move it (the first is gated out here: |M (m - off)|
+        # is 41.8 uT against the 47.1 uT it expects), and the offsets a ground station sees
+        np.testing.assert_allclose(cal.soft_iron_D, M - np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(cal.bias_b, M @ off, rtol=1e-12)
+        np.testing.assert_allclose(cal.correct(m), M @ (m - off), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(core.mag_offsets_b, off, rtol=1e-12)
 
 
 def test_iris_heading_is_better_with_the_soft_iron_calibrated(iris, iris_cal):
