@@ -173,14 +173,22 @@ def rad_to_heading_deg(heading_rad: float) -> int:
 
 def s_to_usec(t_s: float) -> int:
     """Seconds -> integer microseconds, rounded to nearest (``int(1.001 * 1e6)`` truncates
-    1000999.9999999999 to 1000999 us)."""
-    return _round(t_s * USEC_PER_S)
+    1000999.9999999999 to 1000999 us). When a neighbour of that count is the one whose seconds
+    are exactly ``t_s`` it is returned instead, so that ``s_to_usec(usec_to_s(n)) == n`` for
+    every ``n`` below 2**52: the division and the product each round by up to 2**-53, which
+    near 2**52 us adds up to more than half a microsecond (found by the property test at
+    n = 4326067252586881), and below 2**52 no two counts share a double."""
+    r = _round(t_s * USEC_PER_S)
+    if r / USEC_PER_S != t_s:
+        for c in (r - 1, r + 1):
+            if c / USEC_PER_S == t_s:
+                return c
+    return r
 
 
 def usec_to_s(time_usec: int) -> float:
-    """Seconds of an integer microsecond count; ``s_to_usec(usec_to_s(n)) == n`` for every
-    ``n`` below 2**52 (the relative error of the double, 2**-53, stays below half a microsecond
-    and we round, not truncate)."""
+    """Seconds of an integer microsecond count; :func:`s_to_usec` inverts it exactly for every
+    ``n`` below 2**52."""
     return time_usec / USEC_PER_S
 
 

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -163,6 +164,15 @@ def test_time_usec_rounds_not_truncates():
 @given(st.integers(min_value=0, max_value=2**52 - 1))
 def test_time_usec_round_trip_is_exact(n):
     assert units.s_to_usec(units.usec_to_s(n)) == n
+
+
+def test_time_usec_round_trip_near_2_52():
+    # the counterexample hypothesis found (two roundings adding up to more than half a
+    # microsecond), and a dense sweep of the top of the range, where it is most likely
+    assert units.s_to_usec(units.usec_to_s(4_326_067_252_586_881)) == 4_326_067_252_586_881
+    rng = np.random.default_rng(1)
+    for n in rng.integers(2**51, 2**52, 20000):
+        assert units.s_to_usec(units.usec_to_s(int(n))) == int(n)
 
 
 @settings(max_examples=300, deadline=None)
