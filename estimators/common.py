@@ -378,6 +378,12 @@ class DelayedIntegral:
         self.t = 0.0
         self._mark = self._h[0]
 
+    @classmethod
+    def for_gps(cls, delay_s: float, timeout_s: float) -> "DelayedIntegral":
+        """The window a filter with a GPS timeout needs: at least 5 s, at least the timeout
+        (the longest interval between two GPS accelerations it still compares)."""
+        return cls(delay_s, max(5.0, timeout_s))
+
     def add(self, v, dt: float) -> None:
         self._push(v[0] * dt, v[1] * dt, v[2] * dt, dt, dt)
 
@@ -438,7 +444,7 @@ class AveragedGpsGravity:
         self.ra_dt = 0.0
         self.age_s = math.inf  # since the last GPS acceleration
         self.down_b = None  # the gravity direction in body axes the last one implied
-        self._delayed = DelayedIntegral(self.delay_s, max(5.0, self.timeout_s)) if self.delay_s > 0.0 else None
+        self._delayed = DelayedIntegral.for_gps(self.delay_s, self.timeout_s) if self.delay_s > 0.0 else None
 
     def active(self, accel_ref, dt: float) -> bool:
         """Whether this sample is in GPS mode (a GPS acceleration now or within the timeout)."""

@@ -344,7 +344,8 @@ class DcmFilter(StreamingAttitudeFilter):
         super().__init__(DcmParams() if params is None else params, q0)
         p = self.params
         # gps_delay_s: the earth-frame specific force as a timed integral, for late GPS accelerations
-        self._delayed = self._new_delayed() if p.gps_delay_s > 0.0 and p.gps_accel_average else None
+        self._delayed = (DelayedIntegral.for_gps(p.gps_delay_s, p.gps_timeout_s)
+                         if p.gps_delay_s > 0.0 and p.gps_accel_average else None)
 
     def _set_attitude(self, q_nb) -> None:
         s = self._state
@@ -368,13 +369,9 @@ class DcmFilter(StreamingAttitudeFilter):
                            r[6] * accel[0] + r[7] * accel[1] + r[8] * accel[2]), dt)
                 else:
                     d.advance(dt)
-            elif d.t > 0.0:
-                self._delayed = self._new_delayed()  # GPS mode over: the next window starts afresh
+            elif d.t > 0.0:  # GPS mode over: the next window starts afresh
+                self._delayed = DelayedIntegral.for_gps(self.params.gps_delay_s, self.params.gps_timeout_s)
         return ev
-
-    def _new_delayed(self):
-        p = self.params
-        return DelayedIntegral(p.gps_delay_s, max(5.0, p.gps_timeout_s))
 
     def _down_b(self) -> tuple:
         return self._state.R[6:9]
