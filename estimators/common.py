@@ -24,12 +24,14 @@ from estimators.base import MIN_ACCEL_NORM, check_dt
 from estimators.triad import DegenerateObservation, triad_quat
 from quadsitl.frames import GRAVITY, mag_field_ned
 
-COUNTER_KEYS = ("updates", "nonfinite", "freefall", "mag_zero", "mag_rejected", "state_reset")
+COUNTER_KEYS = ("updates", "nonfinite", "freefall", "mag_zero", "mag_rejected", "state_reset", "heading_late")
 """``updates``: samples that stepped the filter (alignment included); ``nonfinite``: samples
 rejected whole; ``freefall``: accelerometer correction skipped (norm below MIN_ACCEL_NORM, or
 the GPS-corrected gravity observation that small); ``mag_zero``: magnetometer sample of zero
 norm, or below ``MAG_MIN_RATIO`` of the near-zero policy's reference (``mag_floor``), ignored; ``mag_rejected``: magnetometer sample refused by the disturbance gate;
-``state_reset``: a step whose result was not a valid attitude and was undone."""
+``state_reset``: a step whose result was not a valid attitude and was undone; ``heading_late``:
+the first magnetometer sample came more than ``ALIGN_MAG_WAIT_S`` after the alignment and the
+heading was turned onto it."""
 
 MAG_MIN_RATIO = 0.1
 """A magnetometer sample whose norm is below this fraction of the filter's reference norm is
@@ -288,6 +290,32 @@ def canonical_quat_v(q: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- alignment
 
+ALIGN_MAG_WAIT_S = 1.0
+"""s a filter that needs a magnetometer sample to start (Suh, Ferrarese) waits for one, from its
+first usable accelerometer sample, before it aligns on the accelerometer alone (heading 0,
+unknown).  An 8 Hz compass is ten periods inside it; a vehicle with no compass (or a log without
+one) gets a filter that runs.  A magnetometer sample that comes later than this after the
+alignment (all four filters) turns the heading onto it and keeps the tilt and the rest of the
+state (:func:`heading_turn`); docs/attitude_filters.md, "Common policies"."""
+
+
+def heading_turn(q_nb, mag_b, mag_ref_n_unit=(1.0, 0.0, 0.0)):
+    """The turn about the earth's down axis (rad, in (-pi, pi]) after which the attitude ``q_nb``
+    puts the reading ``mag_b`` (body, any unit) on the reference field's horizontal direction
+    (``mag_ref_n_unit``, NED; the default is magnetic north).  The reading is projected through
+    the estimate's own tilt, so a tilt error e leaves up to e tan(dip) of heading.  ``None`` when
+    the reading or the reference has no horizontal part."""
+    w, x, y, z = (float(v) for v in q_nb)
+    m0, m1, m2 = (float(v) for v in mag_b)
+    hx = (1 - 2 * (y * y + z * z)) * m0 + 2 * (x * y - w * z) * m1 + 2 * (x * z + w * y) * m2
+    hy = 2 * (x * y + w * z) * m0 + (1 - 2 * (x * x + z * z)) * m1 + 2 * (y * z - w * x) * m2
+    rx, ry = float(mag_ref_n_unit[0]), float(mag_ref_n_unit[1])
+    if not (math.hypot(hx, hy) > 0.0 and math.hypot(rx, ry) > 0.0):
+        return None
+    turn = math.atan2(ry, rx) - math.atan2(hy, hx)
+    return math.atan2(math.sin(turn), math.cos(turn)) if abs(turn) > math.pi else turn
+
+
 
 def initial_alignment(accel_b, mag_b, mag_ref_n_unit) -> tuple:
     """First attitude from one sample: TRIAD (gravity primary, THESIS.md 3.4) when the
@@ -523,6 +551,7 @@ class StreamingAttitudeFilter:
         self._mag_floor_age_s = 0.0  # s since the last non-zero magnetometer reading
         self._heading_known = False
         self._aligned = False
+        self._aligned_s = 0.0  # s since the (last) alignment
         if q0 is not None:
             q = np.asarray(q0, dtype=float)
             if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) == 0.0:
@@ -588,11 +617,23 @@ class StreamingAttitudeFilter:
             if skip:
                 c["mag_zero"] += 1
                 m = None
+        if self._aligned:
+            self._aligned_s += dt
+        if m is not None and self._aligned and not self._heading_known and self._aligned_s > ALIGN_MAG_WAIT_S:
+            # the first magnetometer sample long after the start (a compass that came up late):
+            # turn the heading onto it and keep the tilt the filter has flown, and its state
+            turn = heading_turn(self.q_nb, m, self._mag_ref_n)
+            if turn is not None:
+                self.turn_heading(turn)
+                self._heading_known = True
+                self._mag_ref_norm = mn
+                c["heading_late"] += 1
         if not self._aligned or (not self._heading_known and m is not None):
             res = initial_alignment(a, m, self._mag_ref_n)
             if res is not None and (not self._aligned or res[1]):
                 self._set_attitude(res[0])
                 self._aligned = True
+                self._aligned_s = 0.0
                 self._heading_known = res[1]
                 if res[1]:
                     self._mag_ref_norm = mn

@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay  # noqa: F401
-from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, norm3, quat_to_rows, release_direction
+from estimators.common import ALIGN_MAG_WAIT_S, AveragedGpsGravity, StaticMonitor, heading_turn, initial_alignment
+from estimators.common import mag_floor, norm3, quat_to_rows, release_direction
 from estimators.common import released_var as _released_var
 from quadsitl.frames import GRAVITY, IDENTITY_Q, mag_field_ned
 
@@ -368,7 +369,10 @@ def _finite(*vals) -> bool:
 class FerrareseFilter:
     """Streaming Ferrarese EKF (see module docstring). ``q0`` given: start there; ``None``:
     the first sample with a valid accelerometer and magnetometer initialises the state by
-    TRIAD (until then ``q_nb`` is the identity, samples counted as ``'unaligned'``)."""
+    TRIAD (until then ``q_nb`` is the identity, samples counted as ``'unaligned'``); with no
+    magnetometer sample for ``ALIGN_MAG_WAIT_S`` of usable accelerometer samples, the tilt is
+    aligned on the accelerometer with heading 0 (``'aligned_without_mag'``) and the heading turned
+    onto the first field sample that comes (``'heading_late'``; tilt, biases and P kept)."""
 
     def __init__(self, params: FerrareseParams | None = None, q0=None):
         self.params = params if params is not None else FerrareseParams()
@@ -394,6 +398,8 @@ class FerrareseFilter:
             "freefall": 0,
             "mag_zero": 0,
             "unaligned": 0,
+            "aligned_without_mag": 0,
+            "heading_late": 0,
             "triad_degenerate": 0,
             "accel_only": 0,
             "covariance_reset": 0,
@@ -401,6 +407,8 @@ class FerrareseFilter:
             "static_reconverge": 0,
         }
         self._static = StaticMonitor()
+        self._wait_s = 0.0  # s of usable accelerometer samples waited for a magnetometer sample
+        self._heading_known = q0 is not None
         if q0 is None:
             self._q = tuple(IDENTITY_Q.tolist())
             self._aligned = False
@@ -502,11 +510,27 @@ class FerrareseFilter:
                     nb = nbasis if nbasis is not None else _basis(down_n, self._m_n, p.triad_min_sin)
                     self._q = _canonical(triad_from_bases(_basis(down_b, m, p.triad_min_sin), nb))
                     self._aligned = True
+                    self._heading_known = True
                     return self.q_nb
                 except _Degenerate:
                     pass
+            if accel_ok:
+                self._wait_s += dt
+                if self._wait_s > ALIGN_MAG_WAIT_S:
+                    # no compass: tilt from the accelerometer, heading 0 until a field sample comes
+                    self._q = _canonical(list(initial_alignment(a, None, None)[0]))
+                    self._aligned = True
+                    self.counters["aligned_without_mag"] += 1
+                    return self.q_nb
             self.counters["unaligned"] += 1
             return self.q_nb
+        if mag_ok and not self._heading_known:
+            # the first field sample after an alignment without one: turn the heading onto it
+            turn = heading_turn(self._q, m, self._m_n)
+            if turn is not None:
+                self.turn_heading(turn)
+                self._heading_known = True
+                self.counters["heading_late"] += 1
 
         # -- predict (eq. 3.27: x_bar = x + f(x) Ts, here the exact quaternion exponential) --
         b = self._b

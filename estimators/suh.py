@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay, finite_sample  # noqa: F401
-from estimators.common import AveragedGpsGravity, StaticMonitor, mag_floor, release_direction, yaw_turned
+from estimators.common import ALIGN_MAG_WAIT_S, AveragedGpsGravity, StaticMonitor, heading_turn, initial_alignment
+from estimators.common import mag_floor, release_direction, yaw_turned
 from estimators.common import released_var as _released_var
 from estimators.triad import DegenerateObservation, triad_dcm
 from quadsitl.frames import G_N, GRAVITY, IDENTITY_Q, dcm_to_quat, mag_field_ned
@@ -396,7 +397,10 @@ def _vec3(name: str, v) -> np.ndarray:
 class SuhFilter:
     """Streaming Suh filter (see module docstring). ``q0`` given: start there; ``None``: align
     by TRIAD on the first sample with a valid accelerometer and magnetometer (until then
-    ``q_nb`` is the identity and the samples are counted as ``'unaligned'``)."""
+    ``q_nb`` is the identity and the samples are counted as ``'unaligned'``); with no
+    magnetometer sample for ``ALIGN_MAG_WAIT_S`` of usable accelerometer samples, align the tilt
+    on the accelerometer with heading 0 (``'aligned_without_mag'``) and turn the heading onto
+    the first field sample that comes (``'heading_late'``; tilt and state kept)."""
 
     def __init__(self, params: SuhParams | None = None, q0=None):
         self.params = params if params is not None else SuhParams()
@@ -424,6 +428,8 @@ class SuhFilter:
             "freefall": 0,
             "mag_zero": 0,
             "unaligned": 0,
+            "aligned_without_mag": 0,
+            "heading_late": 0,
             "ext_acc": 0,
             "covariance_reset": 0,
             "static_checks": 0,
@@ -431,13 +437,16 @@ class SuhFilter:
         }
         self._static = StaticMonitor()
         self._at_rest = False
+        self._wait_s = 0.0  # s of usable accelerometer samples waited for a magnetometer sample
         if q0 is None:
             self._q = IDENTITY_Q.copy()
             self._aligned = False
+            self._heading_known = False
         else:
             q = _vec4(q0)
             self._q = _normalized(q.tolist())
             self._aligned = True
+            self._heading_known = True
 
     # -- properties -------------------------------------------------------------------------
     @property
@@ -524,11 +533,27 @@ class SuhFilter:
                 try:
                     self._q = triad_alignment(a, m, self._m_n, r if use_ref else None)
                     self._aligned = True
+                    self._heading_known = True
                     return self._q.copy()
                 except DegenerateObservation:
                     pass
+            if a_norm >= MIN_ACCEL_NORM:
+                self._wait_s += dt
+                if self._wait_s > ALIGN_MAG_WAIT_S:
+                    # no compass: tilt from the accelerometer, heading 0 until a field sample comes
+                    self._q = np.array(initial_alignment(a.tolist(), None, None)[0])
+                    self._aligned = True
+                    self.counters["aligned_without_mag"] += 1
+                    return self._q.copy()
             self.counters["unaligned"] += 1
             return self._q.copy()
+        if m_norm and not self._heading_known:
+            # the first field sample after an alignment without one: turn the heading onto it
+            turn = heading_turn(self._q, m.tolist(), self._m_n)
+            if turn is not None:
+                self.turn_heading(turn)
+                self._heading_known = True
+                self.counters["heading_late"] += 1
 
         omega = (g - self._bg).tolist()
         self._q, self._P = predict(

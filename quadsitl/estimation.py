@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimators import dcm, ferrarese, madgwick, suh
-from estimators.common import yaw_turned
+from estimators.common import heading_turn, yaw_turned
 from estimators.calibration import (CrassidisMagCalibrator, ImuRestCalibrator, MagOffsetLearner, hard_iron_least_squares,
                                     known_norm_start)
 from estimators.base import MAX_DT_S
@@ -449,11 +449,8 @@ class EstimatorCore:
         as ArduPilot re-aligns its yaw when the compass calibration changes."""
         m = np.asarray(mag_b, dtype=float)
         for f in self.filters.values():
-            w, x, y, z = (float(v) for v in f.q_nb)
-            hx = (1 - 2 * (y * y + z * z)) * m[0] + 2 * (x * y - w * z) * m[1] + 2 * (x * z + w * y) * m[2]
-            hy = 2 * (x * y + w * z) * m[0] + (1 - 2 * (x * x + z * z)) * m[1] + 2 * (y * z - w * x) * m[2]
-            if math.hypot(hx, hy) > 0.0:
-                turn = -math.atan2(hy, hx)
+            turn = heading_turn(f.q_nb, m)
+            if turn is not None:
                 f.turn_heading(turn)
                 if getattr(getattr(f, "params", None), "release_bias_on_realign", False):
                     # the raw field's heading error, |turn| at the end, built up over the time

@@ -15,7 +15,7 @@ from protocol import hil
 from protocol.mavlink import Decoder, encode, make_mav
 from protocol.tlog import TlogWriter
 from quadsitl.cli import main
-from quadsitl.estimation import ATTITUDE_FILTERS, POSITION_FILTERS, CoreConfig, EstimatorCore
+from quadsitl.estimation import ATTITUDE_FILTERS, FLIGHT_PARAMS, POSITION_FILTERS, CoreConfig, EstimatorCore
 from quadsitl.replay import replay
 
 LOGS = "/work/shared/data/logs"
@@ -166,10 +166,15 @@ def test_dronekit_log171_vs_att():
 
 
 def test_erle_loiter_vs_att():
-    # no magnetometer data in this log (MAG all zero): only roll/pitch are comparable; 5 deg as above
-    res = replay(_real("erle_pxf_Loiter_RTL.bin"), CoreConfig(attitude=("dcm", "madgwick")))
+    # no magnetometer data in this log (MAG all zero): only roll/pitch are comparable; 5 deg as
+    # above, for all four filters (before session 8 Suh and Ferrarese waited for a compass that
+    # never came and answered the identity: 10.7 / 4.0 deg, the flight's own roll/pitch). The
+    # configuration `quadsitl replay` uses by default: the flight tuning (with Suh's thesis
+    # R_a = 0.004 m^2/s^4 its bias states absorb this copter's vibration and it runs off,
+    # docs/replay.md) and the 2 s at-rest gyro calibration
+    res = replay(_real("erle_pxf_Loiter_RTL.bin"), CoreConfig(params=dict(FLIGHT_PARAMS), rest_calibration_s=2.0))
     assert any("magnetometer" in n for n in res.notes)
-    for name in ("dcm", "madgwick"):
+    for name in ("dcm", "madgwick", "suh", "ferrarese"):
         v = res.attitude_rmse_deg[name]
         assert v["roll"] < 5.0 and v["pitch"] < 5.0, (name, v)
         assert math.isfinite(v["yaw"])

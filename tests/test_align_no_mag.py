@@ -1,0 +1,118 @@
+"""Alignment without a magnetometer, and a compass that comes up late (all four filters).
+
+Policy (estimators.common.ALIGN_MAG_WAIT_S, docs/attitude_filters.md "Common policies"): DCM and
+Madgwick align the tilt on the first accelerometer sample; Suh and Ferrarese wait up to
+ALIGN_MAG_WAIT_S for a field sample, then align the tilt on the accelerometer with heading 0.
+A first field sample later than ALIGN_MAG_WAIT_S after the alignment turns the heading onto it
+and keeps the tilt (no re-alignment on one accelerometer sample, which in flight reads thrust).
+Found on a real log without compass data (erle_pxf_Loiter_RTL.bin): Suh and Ferrarese never
+started and answered the identity for the whole flight.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from estimators import dcm, ferrarese, madgwick, suh
+from estimators.common import ALIGN_MAG_WAIT_S, heading_turn
+from helpers_attitude import heading_error, sinusoid_attitude, synth_imu, tilt_error
+
+FILTERS = {
+    "dcm": lambda: dcm.DcmFilter(),
+    "madgwick": lambda: madgwick.MadgwickFilter(),
+    "suh": lambda: suh.SuhFilter(),
+    "ferrarese": lambda: ferrarese.FerrareseFilter(),
+}
+DT = 0.004  # s, 250 Hz
+T_MAG = 6.0  # s, the first magnetometer sample of the late-compass case
+PULSE = (T_MAG - 0.1, T_MAG + 0.1)  # s, a 3 m/s^2 north acceleration around it
+A_PULSE = 3.0  # m/s^2: the accelerometer's tilt then is atan(3 / 9.81) = 17 deg off gravity
+YAW0 = math.radians(70.0)  # true heading about which the vehicle yaws (the filters start at 0)
+
+
+def _flight(seed: int, t_mag: float):
+    t = np.arange(0.0, 12.0, DT)
+    q = sinusoid_attitude(t, amp_rad=(math.radians(10), math.radians(5), math.radians(20)),
+                          freq_hz=(0.2, 0.13, 0.05), offset_rad=(0.0, 0.0, YAW0))
+    a_n = np.zeros((len(t), 3))
+    a_n[(t >= PULSE[0]) & (t < PULSE[1]), 0] = A_PULSE
+    imu = synth_imu(t, q, a_n=a_n, rng=np.random.default_rng(seed), gyro_noise=0.003, accel_noise=0.02,
+                    mag_noise=0.002)
+    has_mag = (t >= t_mag) & (np.arange(len(t)) % 31 == 0)  # 8 Hz from t_mag
+    return t, q, imu, has_mag
+
+
+def _run(f, imu, has_mag):
+    out = np.empty((len(imu.t_s), 4))
+    for k in range(len(imu.t_s)):
+        f.update(imu.gyro_b[k], imu.accel_b[k], imu.mag_b[k] if has_mag[k] else None, DT)
+        out[k] = f.q_nb
+    return out
+
+
+@pytest.mark.parametrize("name", list(FILTERS))
+def test_runs_without_compass_and_turns_heading_onto_a_late_one(name):
+    t, q, imu, has_mag = _flight(3, T_MAG)
+    f = FILTERS[name]()
+    est = _run(f, imu, has_mag)
+    tilt = np.degrees(tilt_error(est, q))
+    head = np.degrees(np.abs(heading_error(est, q)))
+    c = f.counters
+    if name in ("suh", "ferrarese"):
+        # waited ALIGN_MAG_WAIT_S of usable samples, then aligned once without a compass
+        assert c["unaligned"] == pytest.approx(ALIGN_MAG_WAIT_S / DT, abs=1)
+        assert c["aligned_without_mag"] == 1
+    # tilt without a compass, from the alignment to the pulse: the gyro is exact but for
+    # 0.003 rad/s of noise and the accelerometer reads gravity (noise 0.02 m/s^2 = 0.12 deg per
+    # sample): 1 deg is several times what noise gives; a wrong axis or sign gives ~10 deg
+    flying = (t > ALIGN_MAG_WAIT_S + 0.5) & (t < PULSE[0])
+    assert tilt[flying].max() < 1.0, (name, tilt[flying].max())
+    # the heading is unknown before the compass: the filters start at 0 against a true 50-90
+    assert head[(t > 2.0) & (t < T_MAG)].min() > 30.0
+    k_mag = int(np.argmax(has_mag))
+    assert c["heading_late"] == 1
+    # right after the first field sample: the heading is the reading's through the estimate's
+    # own tilt, error at most tilt * tan(dip) (1.78 at 60.7 deg) plus the reading's noise
+    # (0.002 on a unit field: 0.25 deg on its 0.49 horizontal part)
+    bound = tilt[k_mag - 1] * math.tan(math.radians(60.7)) + 0.5
+    assert head[k_mag] < bound, (name, head[k_mag], bound)
+    # and the tilt is kept: a re-alignment on that sample's accelerometer would put it ~17 deg off
+    # (the 3 m/s^2 pulse); what the filters' own gains let the pulse do in its 0.2 s stays under
+    # half of that
+    snap = math.degrees(math.atan(A_PULSE / 9.80665))
+    assert tilt[k_mag] < 0.5 * snap and tilt[k_mag] - tilt[k_mag - 1] < 0.5, (name, tilt[k_mag - 1], tilt[k_mag])
+    # and the heading holds afterwards with the compass (2 deg: the tilt bound times tan(dip))
+    assert head[t > T_MAG + 2.0].max() < 2.0, (name, head[t > T_MAG + 2.0].max())
+
+
+@pytest.mark.parametrize("name", ["suh", "ferrarese"])
+def test_compass_inside_the_wait_aligns_by_triad(name):
+    # a compass slower than the IMU but inside ALIGN_MAG_WAIT_S: the TRIAD start, as before
+    t, q, imu, has_mag = _flight(4, 0.5)
+    f = FILTERS[name]()
+    est = _run(f, imu, has_mag)
+    c = f.counters
+    assert c["aligned_without_mag"] == 0 and c["heading_late"] == 0
+    assert c["unaligned"] == int(np.argmax(has_mag))
+    assert np.degrees(np.abs(heading_error(est, q)))[t > 1.0].max() < 2.0
+
+
+def test_heading_turn_matches_scipy():
+    rng = np.random.default_rng(11)
+    ref = np.array([math.cos(math.radians(60.7)) * math.cos(0.3), math.cos(math.radians(60.7)) * math.sin(0.3),
+                    math.sin(math.radians(60.7))])
+    for _ in range(50):
+        r = Rotation.random(random_state=rng)
+        m = rng.normal(size=3)
+        x, y, z, w = r.as_quat()
+        turn = heading_turn((w, x, y, z), m, ref)
+        # the turned attitude puts the reading's horizontal part on the reference's
+        h = (Rotation.from_euler("z", turn) * r).apply(m)
+        assert abs(math.atan2(h[1], h[0]) - math.atan2(ref[1], ref[0])) < 1e-9
+        assert -math.pi < turn <= math.pi
+    # a reading along the vertical has no heading: None, and no turn
+    assert heading_turn((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0)) is None
