@@ -647,8 +647,8 @@ class StreamingAttitudeFilter:
         if norm3(a) < MIN_ACCEL_NORM:
             c["freefall"] += 1
             a = None
-        if not self.params.use_gps_accel:
-            r = None
+        if not self.params.use_gps_accel or not self._heading_known:
+            r = None  # an earth-frame acceleration needs the heading to be turned into body axes
         ev = self._step(g, a, m, dt, r)
         if ev:
             if ev & EV_FREEFALL:

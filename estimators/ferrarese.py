@@ -491,6 +491,8 @@ class FerrareseFilter:
             if mn != 0.0:
                 self._mag_age_s = 0.0
             mag_ok = not skip
+        if self._aligned and not self._heading_known:
+            r = None  # an earth-frame acceleration needs the heading to be turned into body axes
         averaged = p.use_gps_accel and p.gps_accel_average
         if averaged or r is None or not p.use_gps_accel:
             down_n = self._down_n

@@ -518,6 +518,8 @@ class SuhFilter:
             self.counters["nonfinite"] += 1
             return self._q.copy()
         p = self.params
+        if self._aligned and not self._heading_known:
+            r = None  # an earth-frame acceleration needs the heading to be turned into body axes
         use_ref = p.use_gps_accel and r is not None
         a_norm = math.hypot(*a.tolist())
         m_norm = None if m is None else math.hypot(*m.tolist())

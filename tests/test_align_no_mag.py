@@ -116,3 +116,33 @@ def test_heading_turn_matches_scipy():
         assert -math.pi < turn <= math.pi
     # a reading along the vertical has no heading: None, and no turn
     assert heading_turn((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0)) is None
+
+
+GPS_PARAMS = {
+    "dcm": lambda: dcm.DcmFilter(dcm.DcmParams(use_gps_accel=True, gps_accel_average=False)),
+    "madgwick": lambda: madgwick.MadgwickFilter(madgwick.MadgwickParams(use_gps_accel=True, gps_accel_average=False)),
+    "suh": lambda: suh.SuhFilter(suh.SuhParams(use_gps_accel=True, gps_accel_average=False)),
+    "ferrarese": lambda: ferrarese.FerrareseFilter(ferrarese.FerrareseParams(use_gps_accel=True,
+                                                                             gps_accel_average=False)),
+}
+
+
+@pytest.mark.parametrize("name", list(GPS_PARAMS))
+def test_no_gps_acceleration_while_the_heading_is_unknown(name):
+    # an earth-frame (NED) acceleration can be turned into body axes only through the heading:
+    # without a compass the filters' heading is 0 against a true 50-90 deg, so the GPS
+    # acceleration would be applied 50-90 deg off. Until the first field sample it is ignored:
+    # the run equals the run without it bit for bit; afterwards it is used (the runs differ)
+    t, q, imu, has_mag = _flight(5, T_MAG)
+    a_n = np.zeros((len(t), 3))
+    a_n[(t >= 3.0) & (t < 3.5), 0] = A_PULSE  # what a GPS would report, any value will do
+    with_ref, without = GPS_PARAMS[name](), GPS_PARAMS[name]()
+    k_mag = int(np.argmax(has_mag))
+    out_a, out_b = np.empty((len(t), 4)), np.empty((len(t), 4))
+    for k in range(len(t)):
+        m = imu.mag_b[k] if has_mag[k] else None
+        with_ref.update(imu.gyro_b[k], imu.accel_b[k], m, DT, a_n[k] if k < k_mag else a_n[k] + [1.0, 0.0, 0.0])
+        without.update(imu.gyro_b[k], imu.accel_b[k], m, DT)
+        out_a[k], out_b[k] = with_ref.q_nb, without.q_nb
+    assert np.array_equal(out_a[:k_mag], out_b[:k_mag])
+    assert not np.array_equal(out_a[k_mag + 1:], out_b[k_mag + 1:])
