@@ -1,4 +1,6 @@
-"""Recordings as streams of SI samples: our own HIL tlogs, real ArduPilot tlogs and DataFlash logs.
+"""Recordings as streams of SI samples: our own HIL tlogs, real ArduPilot tlogs and DataFlash logs
+(PX4 ULog files: recognised here by their bytes, read by ``quadsitl.ulog``, whose parser is not a
+protocol dependency).
 
 :func:`open_log` looks at a file's bytes (not its name) and returns one of
 
@@ -7,14 +9,17 @@
   HIL_SENSOR + the HIL_GPS of the same ``time_usec`` + HIL_STATE_QUATERNION), with a frame resent
   after a loss kept once, and the estimator answers recorded per component id, as float32 wire
   values keyed by ``time_boot_ms``;
-- :class:`SensorStream` (a real autopilot's tlog or DataFlash ``.bin``): time-ordered
-  :class:`LogEvent` s of kind ``imu``, ``mag``, ``baro``, ``gps`` and ``reference`` (the
-  autopilot's own attitude estimate, Euler angles in rad).
+- :class:`SensorStream` (a real autopilot's tlog or ArduPilot DataFlash ``.bin``; ``quadsitl.ulog``
+  builds the same from a PX4 ULog ``.ulg``): time-ordered :class:`LogEvent` s of kind ``imu``, ``mag``,
+  ``baro``, ``gps`` and ``reference`` (the autopilot's own attitude estimate, ZYX Euler angles
+  in rad).
 
 Everything is in SI and in the body frame FRD (ArduPilot logs its IMU and compass after the
-board-orientation rotation, in FRD).  Field mappings, units and the checks made on the real logs
-are in docs/replay.md.  A file that is not a log raises :class:`LogFormatError`; a damaged log is
-read to its last good packet and what was skipped is counted in ``stats``.
+board-orientation rotation, in FRD; PX4's ``sensor_combined`` / ``vehicle_magnetometer`` are in
+the FRD body frame too, and ``vehicle_attitude.q`` is body -> NED like our ``q_nb``).  Field
+mappings, units and the checks made on the real logs are in docs/replay.md.  A file that is not a
+log raises :class:`LogFormatError`; a damaged log is read to its last good packet and what was
+skipped is counted in ``stats``.
 """
 
 from __future__ import annotations
@@ -190,8 +195,9 @@ class LogEvent:
 
 @dataclass
 class SensorStream:
-    """A real log: ``events`` sorted by time (ties keep file order), ``kind`` 'ardupilot-tlog'
-    or 'dataflash', ``sources`` which message fed each event kind, ``utc_date`` the UTC date of
+    """A real log: ``events`` sorted by time (ties keep file order; in a ULog a mag / baro / GPS
+    sample comes before the IMU sample of the same time), ``kind`` 'ardupilot-tlog', 'dataflash'
+    or 'ulog', ``sources`` which message fed each event kind, ``utc_date`` the UTC date of
     the first GPS fix that carries one (None if the log has none), ``vehicle`` the firmware
     string if the log holds one."""
 
@@ -418,30 +424,35 @@ def _read_dataflash(path: str) -> SensorStream:
 
 # ------------------------------------------------------------------------------ entry point
 
-FORMATS = ("auto", "tlog", "dataflash")
+ULOG_MAGIC = b"ULog\x01\x12\x35"  # the PX4 ULog file header (read by quadsitl.ulog, not here)
+FORMATS = ("auto", "tlog", "dataflash", "ulog")
 
 
 def sniff(path: str | os.PathLike) -> str:
-    """'dataflash' or 'tlog' from the file's first bytes, else :class:`LogFormatError`."""
+    """'dataflash', 'ulog' (the ULog magic ``ULog`` 01 12 35) or 'tlog' from the file's first
+    bytes, else :class:`LogFormatError`."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise LogFormatError(f"{path}: no such file")
     if os.path.isdir(path):
-        raise LogFormatError(f"{path}: is a directory, expected a .tlog or DataFlash .bin file")
+        raise LogFormatError(f"{path}: is a directory, expected a .tlog, DataFlash .bin or ULog .ulg file")
     with open(path, "rb") as f:
         head = f.read(16)
     if not head:
         raise LogFormatError(f"{path}: the file is empty")
     if head[:2] == DATAFLASH_HEAD:
         return "dataflash"
+    if head[:7] == ULOG_MAGIC:
+        return "ulog"
     if head[:8] == b"\x89PNG\r\n\x1a\n":
-        raise LogFormatError(f"{path}: a PNG image, not a .tlog or DataFlash .bin log")
+        raise LogFormatError(f"{path}: a PNG image, not a .tlog, DataFlash .bin or ULog .ulg log")
     return "tlog"
 
 
 def open_log(path: str | os.PathLike, fmt: str = "auto") -> HilRecording | SensorStream:
     """Read a recording (see the module docstring).  ``fmt`` 'auto' decides from the bytes;
-    'tlog' or 'dataflash' insist on that kind and raise :class:`LogFormatError` otherwise."""
+    'tlog', 'dataflash' or 'ulog' insist on that kind and raise :class:`LogFormatError` otherwise.
+    A ULog file raises :class:`LogFormatError` here: ``quadsitl.ulog.open_recording`` reads it."""
     if fmt not in FORMATS:
         raise ValueError(f"fmt: expected one of {FORMATS}, got {fmt!r}")
     path = os.fspath(path)
@@ -450,6 +461,10 @@ def open_log(path: str | os.PathLike, fmt: str = "auto") -> HilRecording | Senso
         raise LogFormatError(f"{path}: expected a {fmt} file but its first bytes are those of a {kind} file")
     if kind == "dataflash":
         return _read_dataflash(path)
+    if kind == "ulog":
+        # the ULog parser (pyulog) is not a protocol dependency (ARCHITECTURE.md's table): the
+        # wiring reads these, quadsitl.ulog.open_recording
+        raise LogFormatError(f"{path}: a PX4 ULog file: read it with quadsitl.ulog.open_recording")
     try:
         reader = TlogReader(path)
     except NotATlogError as exc:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.logsource import HilRecording, LogFormatError, SensorStream, open_log  # noqa: F401 (re-export)
+from quadsitl.ulog import open_recording
 from quadsitl.estimation import ATTITUDE_FILTERS, POSITION_FILTERS, PRIMARY_COMPONENT, THESIS_EPOCH
 from quadsitl.estimation import CoreConfig, EstimatorCore
 from quadsitl.frames import quat_to_euler, wrap_pi
@@ -39,7 +40,7 @@ class ReplayResult:
 
     path: str
     kind: str
-    reference: str  # 'truth' or the autopilot message compared with ('ATT', 'ATTITUDE')
+    reference: str  # 'truth' or the autopilot message compared with ('ATT', 'ATTITUDE', 'vehicle_attitude')
     stats: dict
     frames: int
     duration_s: float
@@ -217,7 +218,7 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
     if t.size > 1:
         rate = 1.0 / float(np.median(np.diff(t)))
         notes.append(f"IMU rate {rate:.1f} Hz (the filters are tuned for 250 Hz)")
-    ref_name = "ATT" if stream.kind == "dataflash" else "ATTITUDE"
+    ref_name = {"dataflash": "ATT", "ulog": "vehicle_attitude"}.get(stream.kind, "ATTITUDE")
     return ReplayResult(
         path=stream.path, kind=stream.kind, reference=ref_name, stats=stream.stats.as_dict(), frames=int(t.size),
         duration_s=float(t[-1] - t[0]) if t.size else 0.0, skip_s=skip, until_s=until_s, compared_samples=int(np.sum(keep)),
@@ -237,7 +238,7 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
     a GPS date, evaluate the IGRF at the log's date.  Raises
     :class:`protocol.logsource.LogFormatError` for a missing file or a file of the wrong kind."""
     cfg = core_config if core_config is not None else CoreConfig()
-    rec = open_log(path, fmt)
+    rec = open_recording(path, fmt)
     if isinstance(rec, HilRecording):
         return replay_hil(rec, cfg, 0.0 if skip_s is None else float(skip_s), progress)
     if igrf_from_log and rec.utc_date is not None and cfg.igrf_date == THESIS_EPOCH:

@@ -28,8 +28,10 @@ def _fmt(x: float) -> str:
               help="Seconds at the start left out of the scores (alignment).  [default: 0 for our tlogs, 30 for real logs]")
 @click.option("--until", "until_s", type=float, default=None,
               help="Real logs: score only up to this many seconds after the first IMU sample.")
-@click.option("--format", "fmt", type=click.Choice(["auto", "tlog", "dataflash"]), default="auto", show_default=True,
-              help="Insist on a file kind (auto: decide from the file's bytes).")
+@click.option("--format", "fmt", type=click.Choice(["auto", "tlog", "dataflash", "ulog"]), default="auto",
+              show_default=True,
+              help="Insist on a file kind: tlog (MAVLink), dataflash (ArduPilot .bin), ulog (PX4 ULog .ulg); "
+                   "auto: decide from the file's bytes.")
 @click.option("--declination", "declination_deg", type=float, default=None,
               help="Fixed magnetic declination, deg east.  [default: IGRF at the first GPS fix]")
 @click.option("--params", "params_files", multiple=True, type=click.Path(exists=True, dir_okay=False),
@@ -51,7 +53,7 @@ def _fmt(x: float) -> str:
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, params_files, tuning, gps_accel,
             gyro_cal_s, compass_offsets, gps_delay_s, as_json, quiet):
-    """Replay FILE (our own .tlog, an ArduPilot .tlog or a DataFlash .bin) through the estimators.
+    """Replay FILE (our own .tlog, an ArduPilot .tlog, a DataFlash .bin or a PX4 ULog .ulg) through the estimators.
 
     Our tlogs: RMSE against the recorded truth and a float32 bit-for-bit check against the
     recorded live answers.  Real logs: RMS difference from the autopilot's own attitude.
