@@ -417,6 +417,45 @@ def hard_iron_known_norm(mag_b, field_norm: float, noise_std: float, b0=None, pr
     return b * field_norm, cov, float(np.sqrt(np.mean(r * r))) * field_norm
 
 
+LINEAR_START_NORM_TOL = 0.5
+"""Relative deviation of the linear fit's implied field norm from the expected one beyond which
+the fit is no hard iron (:func:`linear_start`): the earth's field spans 22-67 uT, so the default
+expected 47 uT +- 50 % covers the globe, and a fit to readings from one attitude (a cloud of
+noise, which the free ``c`` fits with a sphere of about the noise's size) is far outside."""
+
+
+def linear_start(mag_b, field_norm: float, noise_std: float, sigma_max: float,
+                 rms_sigmas: float = 4.0, norm_tol: float = LINEAR_START_NORM_TOL) -> tuple:
+    """Whether the linear fit (:func:`hard_iron_least_squares`) of ``mag_b`` may start a
+    magnetometer calibration. Returns ``(b, sigma, status)``, ``sigma`` its 1-sigma
+    ``field_norm noise_std / (spread sqrt(N))``; ``status`` is
+
+    * ``'implausible'``: the implied field norm not finite, more than ``norm_tol`` (relative) from
+      ``field_norm``, or not larger than |b|. Readings from one attitude are a cloud of noise:
+      the free ``c = |H|^2 - |b|^2`` fits them with a sphere of about the noise's radius
+      centred near the reading, |b| ~ |H| of the earth (found on a real PX4 log at rest, whose
+      noise 0.7 uT is 7x the configured 0.1: the 1-sigma rule passed at N = 216 with b = 48 uT,
+      implied |H| 1.2 uT, and the start turned every heading by ~100 deg);
+    * ``'residual'``: the RMS of ``|m - b| - |H_fit|`` above ``noise_std (1 + rms_sigmas /
+      sqrt(2 N))`` (the rule of :func:`known_norm_start`: more noise than configured, soft iron,
+      a disturbed field);
+    * ``'sigma'``: ``sigma`` at or above ``sigma_max``;
+    * ``'ok'``.
+    """
+    m = np.asarray(mag_b, float).reshape(-1, 3)
+    n = m.shape[0]
+    b, h, spread = hard_iron_least_squares(m)
+    sigma = field_norm * noise_std / (spread * math.sqrt(n)) if spread > 0.0 else math.inf
+    if not (math.isfinite(h) and abs(h - field_norm) <= norm_tol * field_norm and float(np.linalg.norm(b)) < h):
+        return b, sigma, "implausible"
+    rms = float(np.sqrt(np.mean((np.linalg.norm(m - b, axis=1) - h) ** 2)))
+    if rms >= noise_std * (1.0 + rms_sigmas / math.sqrt(2.0 * n)):
+        return b, sigma, "residual"
+    if sigma >= sigma_max:
+        return b, sigma, "sigma"
+    return b, sigma, "ok"
+
+
 def known_norm_start(mag_b, field_norm: float, noise_std: float, sigma_max: float, b0=None,
                      rms_sigmas: float = 4.0) -> tuple:
     """Whether the known-norm fit (:func:`hard_iron_known_norm`) of ``mag_b`` may start a

@@ -33,8 +33,7 @@ import numpy as np
 
 from estimators import dcm, ferrarese, madgwick, suh
 from estimators.common import heading_turn, yaw_turned
-from estimators.calibration import (CrassidisMagCalibrator, ImuRestCalibrator, MagOffsetLearner, hard_iron_least_squares,
-                                    known_norm_start)
+from estimators.calibration import CrassidisMagCalibrator, ImuRestCalibrator, MagOffsetLearner, known_norm_start, linear_start
 from estimators.base import MAX_DT_S
 from estimators.position import earth_accel
 from estimators.position_ardupilot import Params as ApParams
@@ -372,8 +371,11 @@ class EstimatorCore:
           it: |b| < |H|, its residual noise (RMS at most MAG_START_RMS_SIGMAS of its sampling
           std above the per-axis noise), its largest 1-sigma below MAG_START_SIGMA_T, and no
           mirror solution that fits as well (a level yaw turn has one: the data cannot choose);
-        * else the linear step, when its 1-sigma ``|H| sigma / (spread sqrt(N))`` is below
-          MAG_START_SIGMA_T (it needs no norm: a wrong |H| cannot stop the start)."""
+        * else the linear step, when ``linear_start`` passes it: its implied field norm within
+          50 % of |H| and above |b| (readings from one attitude fit a noise-sized sphere), its
+          residual noise (the same rule), and its 1-sigma ``|H| sigma / (spread sqrt(N))`` below
+          MAG_START_SIGMA_T (session 8: before, the 1-sigma alone, which a real log at rest
+          passed with a 48 uT "hard iron")."""
         buf = self._mag_buffer
         buf.append(m)
         n = len(buf)
@@ -391,10 +393,11 @@ class EstimatorCore:
             if status == "ok":
                 start, how, sig = b, "mag_start_known_norm", np.sqrt(np.diag(cov))
         if start is None:
-            bl, _, spread = hard_iron_least_squares(arr)
-            sl = norm * noise / (spread * math.sqrt(n)) if spread > 0.0 else math.inf
-            if sl < MAG_START_SIGMA_T:
+            bl, sl, status = linear_start(arr, norm, noise, MAG_START_SIGMA_T, rms_sigmas=MAG_START_RMS_SIGMAS)
+            if status == "ok":
                 start, how, sig = bl, "mag_start_linear", np.full(3, sl)
+            elif status != "sigma":
+                self.counters[f"mag_start_linear_{status}"] = self.counters.get(f"mag_start_linear_{status}", 0) + 1
         if start is not None:
             self.counters[how] = self.counters.get(how, 0) + 1
             self.mag_start_sigma_t = sig

@@ -153,23 +153,25 @@ def test_barometer_marked_invalid_gives_no_sample(stream):
 
 # Bound for roll / pitch RMS against EKF2 over 5 s to the end: 2 deg. The vehicle is still apart
 # from 2-6 s, so a right pipeline agrees to a fraction of a degree (VQF: 0.08 deg, README; here,
-# measured: dcm 0.55 / 0.77, madgwick 0.04 / 0.07, ferrarese 0.70 / 1.05). The vehicle is only
-# ~7 deg from level, so a wrong axis gives less than the usual tens of degrees; measured with the
-# IMU and magnetometer axes altered before the replay: y mis-signed 5.3-5.8 deg roll, x mis-signed
-# 13-13.7 deg pitch, x / y swapped 9-9.9 deg on both. 2 deg catches each.
-@pytest.mark.parametrize("name", [
-    "dcm", "madgwick", "ferrarese",
-    pytest.param("suh", marks=pytest.mark.xfail(strict=False, reason=(
-        "measured 2.1 / 4.8 deg: the core's in-flight magnetometer calibration (quadsitl/estimation.py) starts "
-        "at 2.14 s from a hard iron of ~[13, 14, 44] uT (about the whole field) on this already-calibrated "
-        "PX4 magnetometer and turns every heading by ~100 deg; with mag_calibration='none' Suh is 0.2 / 0.1"))),
-])
+# measured since session 8's linear-start guard: dcm 0.19 / 0.34, madgwick 0.09 / 0.08, suh
+# 0.16 / 0.10, ferrarese 0.05 / 0.14). The vehicle is only ~7 deg from level, so a wrong axis gives
+# less than the usual tens of degrees; measured with the IMU and magnetometer axes altered before
+# the replay: y mis-signed 5.3-5.8 deg roll, x mis-signed 13-13.7 deg pitch, x / y swapped
+# 9-9.9 deg on both. 2 deg catches each.
+@pytest.mark.parametrize("name", ["dcm", "madgwick", "suh", "ferrarese"])
 def test_replay_roll_pitch_against_ekf2(replayed, name):
     assert replayed.kind == "ulog" and replayed.reference == "vehicle_attitude"
     # (68.9 - 5) s at 250 Hz = 15975 samples, less the logger's dropouts (0.12 s)
     assert replayed.compared_samples > 15000
     v = replayed.attitude_rmse_deg[name]
     assert v["roll"] < 2.0 and v["pitch"] < 2.0, (name, v)
+    # heading: no GPS, so our declination is the 2.5 deg fallback while EKF2 ran with ~0 (the
+    # field it put on north, above): 2.5 deg of offset plus the compass's own scatter; measured
+    # 1.9-2.5 deg. 4 deg; the bogus in-flight calibration start this log exposed gave ~100
+    assert replayed.declination_deg == pytest.approx(2.5)
+    assert v["yaw"] < 4.0, (name, v)
+    # that start: readings from one attitude (the log's first 2 s at rest) must never start it
+    assert "mag_start_linear" not in replayed.core_counters
 
 
 def test_truncated_copies_read_or_refuse(tmp_path):

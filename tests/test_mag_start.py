@@ -253,3 +253,40 @@ def test_released_var_is_bounded_by_the_start_variance_and_never_lowers():
     assert released_var(1e-8, 5.0, 0.003, 5e4) == pytest.approx(0.45)  # Ferrarese's scale
     with pytest.raises(ValueError, match="std_rad_s"):
         released_var(1e-8, 1e-4, float("nan"), 1.0)
+
+
+def test_linear_start_refuses_one_attitude_whatever_the_noise():
+    """Readings from one attitude are a cloud of noise; the linear step's free c fits them with a
+    sphere of about the noise's radius centred near the reading, |b| ~ |H|. Found on a real PX4
+    log at rest (noise 0.7 uT, 7x the configured 0.1): the 1-sigma rule alone passed at N = 216
+    with a 48 uT "hard iron" and the start turned every heading ~100 deg. With the noise 7x the
+    configured one the 1-sigma is below the start threshold at N = 2000 (what the old rule
+    checked), and the start is still refused, as implausible: the implied field norm is tiny."""
+    from estimators.calibration import linear_start
+    from quadsitl.estimation import MAG_START_SIGMA_T
+
+    rng = np.random.default_rng(21)
+    r_nb = Rotation.from_euler("ZYX", [30.0, 5.0, -7.0], degrees=True)
+    for noise in (NOISE_T, 7 * NOISE_T):
+        for n in (40, 216, 2000):
+            m = r_nb.inv().apply(H_N) + B_TRUE + noise * rng.standard_normal((n, 3))
+            b, sigma, status = linear_start(m, H_T, NOISE_T, MAG_START_SIGMA_T)
+            assert status == "implausible", (noise, n, status)
+            if noise > NOISE_T and n == 2000:
+                assert sigma < MAG_START_SIGMA_T  # the old rule would have started here
+
+
+def test_linear_start_on_a_cone_and_with_more_noise_than_configured():
+    """A full cone of attitudes (roll/pitch +-20 deg, yaw anywhere) with the configured noise:
+    'ok', the hard iron within 0.2 uT (measured 0.02-0.06; its 1-sigma 0.03-0.07). The same
+    geometry with 5x the configured noise: 'residual' (the RMS of |m - b| - |H| is 5 sigma, far
+    above the rule's sigma (1 + 4 / sqrt(2 N)))."""
+    from estimators.calibration import linear_start
+    from quadsitl.estimation import MAG_START_SIGMA_T
+
+    rng = np.random.default_rng(5)
+    for n in (200, 1000):
+        b, sigma, status = linear_start(cone_readings(n, rng), H_T, NOISE_T, MAG_START_SIGMA_T)
+        assert status == "ok" and sigma < MAG_START_SIGMA_T
+        assert np.max(np.abs(b - B_TRUE)) < 0.2e-6, b - B_TRUE
+        assert linear_start(cone_readings(n, rng, noise=5 * NOISE_T), H_T, NOISE_T, MAG_START_SIGMA_T)[2] == "residual"
