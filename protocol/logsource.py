@@ -199,7 +199,8 @@ class SensorStream:
     sample comes before the IMU sample of the same time), ``kind`` 'ardupilot-tlog', 'dataflash'
     or 'ulog', ``sources`` which message fed each event kind, ``utc_date`` the UTC date of
     the first GPS fix that carries one (None if the log has none), ``vehicle`` the firmware
-    string if the log holds one."""
+    string if the log holds one, ``params`` the autopilot parameters named in ``LOG_PARAMS`` that
+    the log records (PARM / PARAM_VALUE; the last value wins)."""
 
     path: str
     kind: str
@@ -208,9 +209,22 @@ class SensorStream:
     sources: dict
     utc_date: datetime.datetime | None = None
     vehicle: str = ""
+    params: dict = field(default_factory=dict)  # the autopilot parameters of LOG_PARAMS the log holds (last value)
 
     def of_kind(self, kind: str) -> list:
         return [e for e in self.events if e.kind == kind]
+
+
+LOG_PARAMS = ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z", "AHRS_ORIENTATION")
+"""ArduPilot parameters a real log's comparison needs: AHRS_TRIM_X/Y (rad) turn the board's
+attitude into the vehicle's that ATT / ATTITUDE report (docs/replay.md, "Real-log comparison")."""
+
+
+def _param(params: dict, name, value) -> None:
+    name = name.decode(errors="replace") if isinstance(name, bytes) else str(name)
+    name = name.rstrip("\x00")
+    if name in LOG_PARAMS and math.isfinite(float(value)):
+        params[name] = float(value)
 
 
 def _finite_vec(*xs) -> np.ndarray:
@@ -261,11 +275,15 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
     offset_s = None  # tlog clock minus boot clock, from the latest boot-stamped message
     counts = stats.counts
     utc_date = None
+    params: dict = {}
     for ts_us, msg in reader:
         if msg.get_srcSystem() != sysid or msg.get_srcComponent() != 1:
             continue
         t = msg.get_type()
         tlog_s = ts_us * 1e-6
+        if t == "PARAM_VALUE":
+            _param(params, msg.param_id, msg.param_value)
+            continue
         if t == imu_name:
             if t == "RAW_IMU":
                 t_s = msg.time_usec * 1e-6
@@ -308,14 +326,14 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
     events.sort(key=lambda e: e.t_s)
     sources = {"imu": imu_name, "mag": imu_name, "baro": "SCALED_PRESSURE", "gps": "GPS_RAW_INT",
                "reference": "ATTITUDE", "system": sysid}
-    return SensorStream(path, "ardupilot-tlog", events, stats, sources, utc_date, vehicle)
+    return SensorStream(path, "ardupilot-tlog", events, stats, sources, utc_date, vehicle, params)
 
 
 # --- DataFlash
 
 _SKIPPED = re.compile(r"Skipped (\d+) bad bytes")
 _BAD = re.compile(r"bad header|bad msg|Failed to parse")
-DF_TYPES = ["IMU", "MAG", "BARO", "GPS", "ATT", "MSG"]
+DF_TYPES = ["IMU", "MAG", "BARO", "GPS", "ATT", "MSG", "PARM"]
 
 
 def _df_time_s(m) -> float:
@@ -352,6 +370,7 @@ def _read_dataflash(path: str) -> SensorStream:
     events: list = []
     utc_date = None
     vehicle = ""
+    params: dict = {}
     captured = io.StringIO()
     with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
         try:
@@ -376,6 +395,9 @@ def _read_dataflash(path: str) -> SensorStream:
             if t == "MSG":
                 if not vehicle and re.match(r"(Ardu|APM)", str(m.Message)):
                     vehicle = str(m.Message)
+                continue
+            if t == "PARM":
+                _param(params, m.Name, m.Value)
                 continue
             t_s = _df_time_s(m)
             if t == "IMU":
@@ -419,7 +441,7 @@ def _read_dataflash(path: str) -> SensorStream:
         raise LogFormatError(f"{path}: a DataFlash log with no IMU sample")
     events.sort(key=lambda e: e.t_s)
     sources = {"imu": "IMU", "mag": "MAG", "baro": "BARO", "gps": "GPS", "reference": "ATT"}
-    return SensorStream(path, "dataflash", events, stats, sources, utc_date, vehicle)
+    return SensorStream(path, "dataflash", events, stats, sources, utc_date, vehicle, params)
 
 
 # ------------------------------------------------------------------------------ entry point

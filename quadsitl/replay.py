@@ -21,7 +21,7 @@ from protocol.logsource import HilRecording, LogFormatError, SensorStream, open_
 from quadsitl.ulog import open_recording
 from quadsitl.estimation import ATTITUDE_FILTERS, POSITION_FILTERS, PRIMARY_COMPONENT, THESIS_EPOCH
 from quadsitl.estimation import CoreConfig, EstimatorCore
-from quadsitl.frames import quat_to_euler, wrap_pi
+from quadsitl.frames import quat_conj, quat_from_euler, quat_mul, quat_to_euler, wrap_pi
 
 AXES = ("roll", "pitch", "yaw")
 NED_AXES = ("north", "east", "down")
@@ -56,6 +56,8 @@ class ReplayResult:
     sources: dict = field(default_factory=dict)
     vehicle: str = ""
     notes: list = field(default_factory=list)
+    board_trim_deg: tuple | None = None  # ArduPilot's AHRS_TRIM_X/Y/Z applied to our attitudes before the comparison
+    attitude_mean_deg: dict | None = None  # real logs: the mean of (ours - autopilot's) per filter and axis
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -207,17 +209,38 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
     keep = np.isfinite(ref_at[:, 0]) & (rel >= skip)
     if until_s is not None:
         keep &= rel <= until_s
-    rmse = {}
+    # ArduPilot reports the vehicle's attitude, the board's turned by AHRS_TRIM_X/Y (the board's
+    # mounting error): R_vehicle = R_board R_trim^T, R_trim = from_euler(trim_x, trim_y, trim_z)
+    # (AP_AHRS's autopilot-body-to-vehicle-body rotation; before ~4.1 its z was 0, and every log
+    # here has AHRS_TRIM_Z = 0). Our filters estimate the board's attitude.
+    trim = None
+    if any(k in stream.params for k in ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z")):
+        trim = tuple(stream.params.get(k, 0.0) for k in ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z"))
+    q_trim_conj = quat_conj(quat_from_euler(*trim)) if trim is not None else None
+    rmse, mean = {}, {}
     for name in names:
-        e = quat_to_euler(np.asarray(est[name]).reshape(-1, 4)) if t.size else np.zeros((0, 3))
+        q = np.asarray(est[name]).reshape(-1, 4)
+        if q_trim_conj is not None and t.size:
+            q = quat_mul(q, np.broadcast_to(q_trim_conj, q.shape))
+        e = quat_to_euler(q) if t.size else np.zeros((0, 3))
         d = wrap_pi(e[keep] - ref_at[keep])
         rmse[name] = {ax: math.degrees(_rms(d[:, j])) for j, ax in enumerate(AXES)}
+        mean[name] = {ax: math.degrees(float(np.mean(d[:, j]))) if d.shape[0] else math.nan
+                      for j, ax in enumerate(AXES)}
     notes = []
     if "mag" not in {e.kind for e in stream.events}:
         notes.append("no usable magnetometer sample in the log: yaw is gyro-only and drifts from its start at 0")
     if t.size > 1:
         rate = 1.0 / float(np.median(np.diff(t)))
         notes.append(f"IMU rate {rate:.1f} Hz (the filters are tuned for 250 Hz)")
+    if not np.any(keep):
+        span = float(rel[-1]) if t.size else 0.0
+        notes.append(f"nothing scored: the IMU spans {span:.1f} s" + (f", all of it inside --skip {skip:g} s" if span < skip
+                     else ", and no reference attitude falls inside the window") + (
+                     f"; a smaller --skip (e.g. {max(0.0, math.floor(span / 4)):g}) scores the rest" if span < skip else ""))
+    if trim is not None:
+        notes.append(f"board trim AHRS_TRIM_X/Y/Z {' / '.join(f'{math.degrees(v):.2f}' for v in trim)} deg "
+                     "applied to our attitudes (the autopilot reports the vehicle's)")
     ref_name = {"dataflash": "ATT", "ulog": "vehicle_attitude"}.get(stream.kind, "ATTITUDE")
     return ReplayResult(
         path=stream.path, kind=stream.kind, reference=ref_name, stats=stream.stats.as_dict(), frames=int(t.size),
@@ -226,6 +249,7 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         declination_deg=math.degrees(core.declination_rad), declination_source=core.declination_source,
         core_counters=dict(core.counters), sources={k: v for k, v in stream.sources.items()},
         vehicle=stream.vehicle, notes=notes,
+        board_trim_deg=None if trim is None else tuple(math.degrees(v) for v in trim), attitude_mean_deg=mean,
     )
 
 

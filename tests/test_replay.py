@@ -178,3 +178,38 @@ def test_erle_loiter_vs_att():
         v = res.attitude_rmse_deg[name]
         assert v["roll"] < 5.0 and v["pitch"] < 5.0, (name, v)
         assert math.isfinite(v["yaw"])
+
+
+def test_ardupilot_board_trim_is_applied_with_its_sign():
+    # ArduPilot reports the vehicle's attitude, the board's turned by AHRS_TRIM_X/Y/Z:
+    # R_vehicle = R_board R_trim^T ("a positive trim value results in a positive vehicle rotation
+    # about that axis, ie a negative offset", AP_AHRS_DCM). log171 has AHRS_TRIM_X = 0.0205 rad
+    # (1.18 deg), AHRS_TRIM_Y = 0.0053 rad. Applied, every filter's mean roll difference from ATT
+    # moves by -1.18 deg (a wrong sign: +1.18), to within the second-order terms of a 1 deg turn
+    # composed with the flight's tilts (< 0.05 deg at 20 deg); the RMS falls with it.
+    from protocol.logsource import open_log
+    from quadsitl.replay import replay_stream
+
+    stream = open_log(_real("dronekit_la_log171.bin"))
+    assert stream.params["AHRS_TRIM_X"] == pytest.approx(0.0205198, abs=1e-6)
+    cfg = CoreConfig(attitude=("dcm", "ferrarese"), params=dict(FLIGHT_PARAMS), rest_calibration_s=2.0)
+    with_trim = replay_stream(stream, cfg, until_s=215.0)
+    assert with_trim.board_trim_deg == pytest.approx((1.1757, 0.3026, 0.0), abs=1e-3)
+    assert any("AHRS_TRIM" in n for n in with_trim.notes)
+    stream.params = {}
+    without = replay_stream(stream, cfg, until_s=215.0)
+    assert without.board_trim_deg is None
+    for name in ("dcm", "ferrarese"):
+        shift = with_trim.attitude_mean_deg[name]["roll"] - without.attitude_mean_deg[name]["roll"]
+        assert shift == pytest.approx(-1.1757, abs=0.05), (name, shift)
+        assert with_trim.attitude_rmse_deg[name]["roll"] < without.attitude_rmse_deg[name]["roll"]
+
+
+def test_a_log_shorter_than_the_skip_says_so():
+    # 21 s of telemetry-rate IMU against the default 30 s skip: nothing to score, and the note
+    # says why and what to do, instead of a table of NaN alone
+    res = replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)))
+    assert res.compared_samples == 0 and math.isnan(res.attitude_rmse_deg["dcm"]["roll"])
+    note = next(n for n in res.notes if n.startswith("nothing scored"))
+    assert "inside --skip 30 s" in note and "smaller --skip" in note
+    assert replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)), skip_s=5.0).compared_samples > 0

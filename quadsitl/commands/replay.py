@@ -117,9 +117,15 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
                + f"; declination {res.declination_deg:.2f} deg ({res.declination_source})")
     what = "vs truth" if res.reference == "truth" else f"vs the autopilot's {res.reference}"
     click.echo(f"  attitude RMSE {what}, deg:")
-    click.echo(f"    {'filter':10s} {'roll':>8s} {'pitch':>8s} {'yaw':>8s}")
+    mean = res.attitude_mean_deg
+    click.echo(f"    {'filter':10s} {'roll':>8s} {'pitch':>8s} {'yaw':>8s}"
+               + ("   mean of (ours - autopilot's): roll, pitch, yaw" if mean else ""))
     for name, v in res.attitude_rmse_deg.items():
-        click.echo(f"    {name:10s} {_fmt(v['roll'])} {_fmt(v['pitch'])} {_fmt(v['yaw'])}")
+        line = f"    {name:10s} {_fmt(v['roll'])} {_fmt(v['pitch'])} {_fmt(v['yaw'])}"
+        if mean:
+            m = mean[name]
+            line += f"   {_fmt(m['roll'])} {_fmt(m['pitch'])} {_fmt(m['yaw'])}"
+        click.echo(line)
     if res.position_rmse_m is not None:
         p = res.position_rmse_m
         click.echo(f"  position RMSE vs truth, m ({position}): north {_fmt(p['north'])} east {_fmt(p['east'])} "
