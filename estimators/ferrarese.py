@@ -732,6 +732,11 @@ class FerrareseFilter:
         K = M[:, :4] @ Si  # eq. 3.27
         if self._freeze_bias:
             K[4:] = 0.0
+        elif not self._heading_known:
+            # no compass yet: the gyro bias about the earth's vertical is not observed (only its
+            # weak coupling through the tilt, which the flight's accelerations swamp); keep it
+            dv = np.array(quat_to_rows(qp)[6:9])
+            K[4:] -= np.outer(dv, dv @ K[4:])
         dx = (K @ [z0 - w, z1 - x, z2 - y, z3 - zz]).tolist()
         # normalisation q -> q/|q| after the update, Jacobian J = blockdiag((I - u u')/|q|, I);
         # Joseph form carried through it: P = J [(I - K H) M (I - K H)' + K R K'] J'

@@ -457,6 +457,11 @@ class SuhFilter:
     def gyro_bias_b(self) -> np.ndarray:
         return self._bg.copy()
 
+    def _down_b(self) -> np.ndarray:
+        """The earth's down axis in body axes, R_nb' [0, 0, 1] (the third row of R_nb)."""
+        w, x, y, z = (float(v) for v in self._q)
+        return np.array([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)])
+
     def turn_heading(self, delta_rad: float) -> None:
         """Turn the attitude estimate about the earth's vertical by ``delta_rad`` (a heading
         re-alignment, e.g. when the magnetometer calibration starts); the rest of the state stays."""
@@ -651,6 +656,10 @@ class SuhFilter:
             R = Ra
             S = hph_r
         K = PHt @ np.linalg.inv(S)  # S.19a
+        if not self._heading_known:
+            # no compass yet: the gyro bias about the earth's vertical is not observed (only its
+            # weak coupling through the tilt, which the flight's accelerations swamp); keep it
+            K[BG] -= np.outer(self._down_b(), self._down_b() @ K[BG])
         dx = K @ z  # S.19b
         self._P = joseph(P, K, H, R)  # S.19c
         self._q = reset(self._q, dx)  # S.20

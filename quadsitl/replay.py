@@ -58,9 +58,15 @@ class ReplayResult:
     notes: list = field(default_factory=list)
     board_trim_deg: tuple | None = None  # ArduPilot's AHRS_TRIM_X/Y/Z applied to our attitudes before the comparison
     attitude_mean_deg: dict | None = None  # real logs: the mean of (ours - autopilot's) per filter and axis
+    series: dict | None = field(default=None, repr=False)
+    """The time series behind the scores, for plots (not in :meth:`as_dict`): ``t_s`` (N,) s from
+    the first IMU sample, ``reference_deg`` (N, 3) roll/pitch/yaw of the truth or the autopilot's
+    (NaN where none), ``estimate_deg`` {filter: (N, 3)} (board trim applied), ``scored`` (N,) bool."""
 
     def as_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(dataclasses.replace(self, series=None))
+        d.pop("series")
+        return d
 
 
 def _rms(x: np.ndarray) -> float:
@@ -100,6 +106,9 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
     names = config.attitude
     n = len(rec.frames)
     att_err = {name: np.full((n, 3), np.nan) for name in names}
+    est_e = {name: np.full((n, 3), np.nan) for name in names}
+    true_e = np.full((n, 3), np.nan)
+    t_rel = np.zeros(n)
     pos_err = np.full((n, 3), np.nan)
     t0 = rec.frames[0].imu.t_s if n else 0.0
     answered = differing = 0
@@ -108,10 +117,15 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
         if fr.reset:
             core.reset()
         out = core.process(fr.imu, fr.mag, fr.baro, fr.gps)
-        if fr.truth is not None and fr.imu.t_s - t0 >= skip_s:
-            for name in names:
-                att_err[name][i] = wrap_pi(quat_to_euler(out.attitude[name]) - quat_to_euler(fr.truth.q_nb))
-            pos_err[i] = out.p_n - fr.truth.p_n
+        t_rel[i] = fr.imu.t_s - t0
+        for name in names:
+            est_e[name][i] = quat_to_euler(out.attitude[name])
+        if fr.truth is not None:
+            true_e[i] = quat_to_euler(fr.truth.q_nb)
+            if fr.imu.t_s - t0 >= skip_s:
+                for name in names:
+                    att_err[name][i] = wrap_pi(est_e[name][i] - true_e[i])
+                pos_err[i] = out.p_n - fr.truth.p_n
         if rec.answers:
             exp = _answer_expectations(config, out)
             frame_differs = False
@@ -149,6 +163,9 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
         position_rmse_m={ax: _rms(pos_err[:, j]) for j, ax in enumerate(NED_AXES)},
         answers=answers, declination_deg=math.degrees(core.declination_rad),
         declination_source=core.declination_source, core_counters=dict(core.counters), notes=notes,
+        series={"t_s": t_rel, "reference_deg": np.degrees(true_e),
+                "estimate_deg": {name: np.degrees(v) for name, v in est_e.items()},
+                "scored": np.isfinite(pos_err[:, 0])},
     )
 
 
@@ -217,12 +234,13 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
     if any(k in stream.params for k in ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z")):
         trim = tuple(stream.params.get(k, 0.0) for k in ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z"))
     q_trim_conj = quat_conj(quat_from_euler(*trim)) if trim is not None else None
-    rmse, mean = {}, {}
+    rmse, mean, est_deg = {}, {}, {}
     for name in names:
         q = np.asarray(est[name]).reshape(-1, 4)
         if q_trim_conj is not None and t.size:
             q = quat_mul(q, np.broadcast_to(q_trim_conj, q.shape))
         e = quat_to_euler(q) if t.size else np.zeros((0, 3))
+        est_deg[name] = np.degrees(e)
         d = wrap_pi(e[keep] - ref_at[keep])
         rmse[name] = {ax: math.degrees(_rms(d[:, j])) for j, ax in enumerate(AXES)}
         mean[name] = {ax: math.degrees(float(np.mean(d[:, j]))) if d.shape[0] else math.nan
@@ -250,6 +268,7 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         core_counters=dict(core.counters), sources={k: v for k, v in stream.sources.items()},
         vehicle=stream.vehicle, notes=notes,
         board_trim_deg=None if trim is None else tuple(math.degrees(v) for v in trim), attitude_mean_deg=mean,
+        series={"t_s": rel, "reference_deg": np.degrees(ref_at), "estimate_deg": est_deg, "scored": keep},
     )
 
 

@@ -146,3 +146,31 @@ def test_no_gps_acceleration_while_the_heading_is_unknown(name):
         out_a[k], out_b[k] = with_ref.q_nb, without.q_nb
     assert np.array_equal(out_a[:k_mag], out_b[:k_mag])
     assert not np.array_equal(out_a[k_mag + 1:], out_b[k_mag + 1:])
+
+
+@pytest.mark.parametrize("name", ["suh", "ferrarese"])
+def test_no_vertical_gyro_bias_learning_without_a_compass(name):
+    # Without a heading reference the gyro bias about the earth's vertical is observed only
+    # through its weak coupling into the tilt, which kinematic accelerations swamp: Suh's and
+    # Ferrarese's bias states then wander (found on erle_pxf_Loiter_RTL.bin: Ferrarese's heading
+    # ran off by 150 deg in 60 s and its pitch by 5 deg). Until a field sample comes, the
+    # vertical part of each update's bias correction is dropped (DCM's and Madgwick's
+    # accelerometer corrections have none by construction). 60 s of +-12 deg attitude, 2 m/s^2
+    # horizontal accelerations, a horizontal gyro bias: the bias estimate's error along the earth
+    # vertical stays below 0.05 rad/s (measured 0.025-0.028: horizontal corrections made at one
+    # tilt have a vertical part at another); without the rule, measured 0.08 (Ferrarese) and
+    # 0.25 rad/s (Suh).
+    t = np.arange(0.0, 60.0, DT)
+    q = sinusoid_attitude(t, amp_rad=(math.radians(12), math.radians(10), math.radians(30)), freq_hz=(0.11, 0.07, 0.03))
+    a_n = np.column_stack([2.0 * np.sin(2 * np.pi * 0.05 * t), 2.0 * np.cos(2 * np.pi * 0.04 * t), np.zeros_like(t)])
+    bias = np.array([0.004, -0.003, 0.0])
+    imu = synth_imu(t, q, a_n=a_n, rng=np.random.default_rng(2), gyro_noise=0.003, accel_noise=0.05, gyro_bias_b=bias)
+    f = FILTERS[name]()
+    worst = 0.0
+    for k in range(len(t)):
+        f.update(imu.gyro_b[k], imu.accel_b[k], None, DT)
+        if f.aligned:
+            r_nb = Rotation.from_quat(np.roll(q[k], -1)).as_matrix()
+            worst = max(worst, abs((r_nb @ (f.gyro_bias_b - bias))[2]))
+    assert f.counters["aligned_without_mag"] == 1
+    assert worst < 0.05, (name, worst)

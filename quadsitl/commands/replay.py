@@ -49,10 +49,14 @@ def _fmt(x: float) -> str:
 @click.option("--gps-delay", "gps_delay_s", type=click.FloatRange(0.0, 2.0), default=0.0, show_default=True,
               help="Age of each GPS fix when it arrives, s, as `estimate --gps-delay` (give the live run's "
                    "value for the bit-for-bit check).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="Write replay_attitude.png (the filters and the reference over time) and replay_error.png "
+                   "(each filter minus the reference) into this directory (needs matplotlib: "
+                   "pip install 'quadsitl[plot]').  [default: no figures]")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, params_files, tuning, gps_accel,
-            gyro_cal_s, compass_offsets, gps_delay_s, as_json, quiet):
+            gyro_cal_s, compass_offsets, gps_delay_s, out_dir, as_json, quiet):
     """Replay FILE (our own .tlog, an ArduPilot .tlog, a DataFlash .bin or a PX4 ULog .ulg) through the estimators.
 
     Our tlogs: RMSE against the recorded truth and a float32 bit-for-bit check against the
@@ -103,9 +107,21 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
     wall = time.monotonic() - wall0
     if not quiet:
         click.echo("\r" + " " * 30 + "\r", err=True, nl=False)
+    figures = []
+    if out_dir is not None:
+        try:
+            from quadsitl.replay_plot import plot_replay
+
+            figures = plot_replay(res, out_dir)
+        except ImportError:
+            click.echo("quadsitl replay: matplotlib is missing, no figures (pip install 'quadsitl[plot]')", err=True)
+        except OSError as exc:
+            click.echo(f"quadsitl replay: cannot write the figures into {out_dir}: {exc.strerror or exc}", err=True)
+            sys.exit(2)
     if as_json:
         d = res.as_dict()
         d["wall_time_s"] = round(wall, 3)
+        d["figures"] = figures
         click.echo(json.dumps(d, default=float, allow_nan=True))
         return
     st = res.stats
@@ -135,3 +151,5 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
         click.echo(f"  live answers: {a['frames_answered']} frames answered, {a['frames_differing']} differ at float32")
     for note in res.notes:
         click.echo(f"  note: {note}")
+    for path in figures:
+        click.echo(f"  figure: {path}")

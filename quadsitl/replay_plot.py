@@ -1,0 +1,104 @@
+"""Figures of a replay (``quadsitl replay --out DIR``): what the scores summarise, over time.
+
+``replay_attitude.png``: roll, pitch and yaw of the reference (the recorded truth, or the
+autopilot's own estimate on a real log) in black and of every filter, the scored window
+unshaded.  ``replay_error.png``: each filter minus the reference per axis (wrapped to +-180 deg),
+each filter's RMS over the scored window in the legend.  Matplotlib is the optional ``plot``
+extra; :func:`plot_replay` raises ImportError without it.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+MAX_POINTS = 20000  # per curve: a 600 s log at 250 Hz is 150k samples, more than a figure's pixels
+
+
+GAP_S = 1.0  # a longer silence in the log is drawn as a gap, not a straight line across it
+
+
+def _decimate(n: int) -> np.ndarray:
+    step = max(1, int(np.ceil(n / MAX_POINTS)))
+    return np.arange(0, n, step)
+
+
+def _broken(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``y`` (float, rows = samples) with the first sample after each gap longer than GAP_S set
+    to NaN, so that matplotlib does not join the two sides."""
+    out = np.array(y, dtype=float, copy=True)
+    if t.size > 1:
+        out[1:][np.diff(t) > GAP_S] = np.nan
+    return out
+
+
+def _shade_unscored(ax, t, scored) -> None:
+    """Grey bands over the samples left out of the scores (alignment skip, after --until, gaps)."""
+    if t.size == 0:
+        return
+    edges = np.flatnonzero(np.diff(np.concatenate([[1], scored.astype(int), [1]])))
+    for a, b in zip(edges[::2], edges[1::2]):  # runs of unscored samples [a, b)
+        ax.axvspan(t[a], t[min(b, t.size - 1)], color="0.9", zorder=0, lw=0)
+
+
+def plot_replay(res, out_dir) -> list:
+    """Write the two figures of ``res`` (a :class:`quadsitl.replay.ReplayResult` with ``series``)
+    into ``out_dir`` (created); returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = res.series
+    if s is None:
+        raise ValueError("plot_replay: the result carries no time series")
+    os.makedirs(out_dir, exist_ok=True)
+    t = np.asarray(s["t_s"], float)
+    ref = np.asarray(s["reference_deg"], float).reshape(-1, 3)
+    scored = np.asarray(s["scored"], bool)
+    idx = _decimate(t.size)
+    ti = t[idx]
+    ref_i = _broken(ti, ref[idx])
+    ref_name = "truth" if res.reference == "truth" else f"autopilot ({res.reference})"
+    vehicle = res.vehicle if len(res.vehicle) <= 40 else res.vehicle[:37] + "..."
+    title = f"{os.path.basename(res.path)}: {res.kind}" + (f", {vehicle}" if vehicle else "")
+    axes_names = ("roll", "pitch", "yaw")
+    paths = []
+
+    fig, axs = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+    for j, ax in enumerate(axs):
+        _shade_unscored(ax, t, scored)
+        ax.plot(ti, ref_i[:, j], color="k", lw=1.6, label=ref_name)
+        for name, e in s["estimate_deg"].items():
+            ax.plot(ti, _broken(ti, np.asarray(e)[idx, j]), lw=0.8, label=name)
+        ax.set_ylabel(f"{axes_names[j]}, deg")
+        ax.grid(alpha=0.3)
+    axs[0].legend(loc="upper right", fontsize=8, ncol=3)
+    axs[0].set_title(title + " (grey: not scored)", fontsize=10)
+    axs[-1].set_xlabel("s from the first IMU sample")
+    fig.tight_layout()
+    p = os.path.join(out_dir, "replay_attitude.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, axs = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+    for j, ax in enumerate(axs):
+        _shade_unscored(ax, t, scored)
+        for name, e in s["estimate_deg"].items():
+            d = (np.asarray(e)[:, j] - ref[:, j] + 180.0) % 360.0 - 180.0
+            rms = res.attitude_rmse_deg[name][axes_names[j]]
+            ax.plot(ti, _broken(ti, d[idx]), lw=0.8, label=f"{name} (RMS {rms:.2f})")
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.set_ylabel(f"{axes_names[j]} error, deg")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8, ncol=2)
+    axs[0].set_title(f"{title}: estimate minus {ref_name} (grey: not scored)", fontsize=10)
+    axs[-1].set_xlabel("s from the first IMU sample")
+    fig.tight_layout()
+    p = os.path.join(out_dir, "replay_error.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
