@@ -126,6 +126,21 @@ def test_cli_own_tlog_json(hil_tlog):
     assert "wall_time_s" in d
 
 
+def test_cli_out_writes_the_figures(hil_tlog, tmp_path):
+    # our own tlog: the reference is the recorded truth; two PNGs whose paths the JSON lists
+    pytest.importorskip("matplotlib", reason="the figures need the plot extra (pip install 'quadsitl[plot]')")
+    path, n = hil_tlog
+    out = tmp_path / "figs"
+    r = CliRunner().invoke(main, ["replay", str(path), "--json", "--quiet", "--out", str(out), "--declination", "2.5"])
+    assert r.exit_code == 0, r.output
+    figs = json.loads(r.stdout)["figures"]
+    assert [os.path.basename(f) for f in figs] == ["replay_attitude.png", "replay_error.png"]
+    for f in figs:
+        with open(f, "rb") as fh:
+            assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+        assert os.path.getsize(f) > 20000  # three panels of curves, not an empty canvas
+
+
 @pytest.mark.parametrize(
     "content",
     [b"\x89PNG\r\n\x1a\n" + bytes(200), np.random.default_rng(5).bytes(5000), b""],
