@@ -228,3 +228,23 @@ def test_a_log_shorter_than_the_skip_says_so():
     note = next(n for n in res.notes if n.startswith("nothing scored"))
     assert "inside --skip 30 s" in note and "smaller --skip" in note
     assert replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)), skip_s=5.0).compared_samples > 0
+
+
+def test_board_trim_on_both_axes_ardusub():
+    # ArduSub_small.BIN sits nearly still with AHRS_TRIM_X/Y = 1.54 / 1.55 deg: with the trim
+    # applied every filter's mean roll and pitch difference from ATT is within 0.3 deg of zero
+    # (measured 0.001-0.04), without it each is ~1.5 deg off (the trim itself); a wrong sign
+    # would put them 3 deg off
+    from protocol.logsource import open_log
+    from quadsitl.replay import replay_stream
+
+    stream = open_log(_real("ardusub_small.BIN"))
+    cfg = CoreConfig(params=dict(FLIGHT_PARAMS), rest_calibration_s=2.0)
+    res = replay_stream(stream, cfg, skip_s=5.0)
+    assert res.board_trim_deg[0] == pytest.approx(1.54, abs=0.01) and res.board_trim_deg[1] == pytest.approx(1.55, abs=0.01)
+    stream.params = {}
+    raw = replay_stream(stream, cfg, skip_s=5.0)
+    for name in res.attitude_mean_deg:
+        for ax, trim in (("roll", res.board_trim_deg[0]), ("pitch", res.board_trim_deg[1])):
+            assert abs(res.attitude_mean_deg[name][ax]) < 0.3, (name, ax, res.attitude_mean_deg[name])
+            assert raw.attitude_mean_deg[name][ax] == pytest.approx(trim, abs=0.3), (name, ax)
