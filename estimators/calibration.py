@@ -430,8 +430,9 @@ def linear_start(mag_b, field_norm: float, noise_std: float, sigma_max: float,
     magnetometer calibration. Returns ``(b, sigma, status)``, ``sigma`` its 1-sigma
     ``field_norm noise_std / (spread sqrt(N))``; ``status`` is
 
-    * ``'implausible'``: the implied field norm not finite, more than ``norm_tol`` (relative) from
-      ``field_norm``, or not larger than |b|. Readings from one attitude are a cloud of noise:
+    * ``'implausible'``: the implied field norm not finite or more than ``norm_tol`` (relative)
+      from ``field_norm`` (a hard iron larger than the field is accepted: ArduPilot's
+      COMPASS_OFFS_MAX allows 180 uT). Readings from one attitude are a cloud of noise:
       the free ``c = |H|^2 - |b|^2`` fits them with a sphere of about the noise's radius
       centred near the reading, |b| ~ |H| of the earth (found on a real PX4 log at rest, whose
       noise 0.7 uT is 7x the configured 0.1: the 1-sigma rule passed at N = 216 with b = 48 uT,
@@ -446,7 +447,7 @@ def linear_start(mag_b, field_norm: float, noise_std: float, sigma_max: float,
     n = m.shape[0]
     b, h, spread = hard_iron_least_squares(m)
     sigma = field_norm * noise_std / (spread * math.sqrt(n)) if spread > 0.0 else math.inf
-    if not (math.isfinite(h) and abs(h - field_norm) <= norm_tol * field_norm and float(np.linalg.norm(b)) < h):
+    if not (math.isfinite(h) and abs(h - field_norm) <= norm_tol * field_norm):
         return b, sigma, "implausible"
     rms = float(np.sqrt(np.mean((np.linalg.norm(m - b, axis=1) - h) ** 2)))
     if rms >= noise_std * (1.0 + rms_sigmas / math.sqrt(2.0 * n)):

@@ -293,7 +293,7 @@ def canonical_quat_v(q: np.ndarray) -> np.ndarray:
 ALIGN_MAG_WAIT_S = 1.0
 """s a filter that needs a magnetometer sample to start (Suh, Ferrarese) waits for one, from its
 first usable accelerometer sample, before it aligns on the accelerometer alone (heading 0,
-unknown).  An 8 Hz compass is ten periods inside it; a vehicle with no compass (or a log without
+unknown).  An 8 Hz compass is eight periods inside it; a vehicle with no compass (or a log without
 one) gets a filter that runs.  A magnetometer sample that comes later than this after the
 alignment (all four filters) turns the heading onto it and keeps the tilt and the rest of the
 state (:func:`heading_turn`); docs/attitude_filters.md, "Common policies"."""
@@ -313,7 +313,11 @@ def heading_turn(q_nb, mag_b, mag_ref_n_unit=(1.0, 0.0, 0.0)):
     if not (math.hypot(hx, hy) > 0.0 and math.hypot(rx, ry) > 0.0):
         return None
     turn = math.atan2(ry, rx) - math.atan2(hy, hx)
-    return math.atan2(math.sin(turn), math.cos(turn)) if abs(turn) > math.pi else turn
+    if turn > math.pi:
+        turn -= 2.0 * math.pi
+    elif turn <= -math.pi:
+        turn += 2.0 * math.pi
+    return turn
 
 
 
@@ -415,6 +419,13 @@ class DelayedIntegral:
     def add(self, v, dt: float) -> None:
         self._push(v[0] * dt, v[1] * dt, v[2] * dt, dt, dt)
 
+    def turned(self, c: float, s: float) -> None:
+        """The frame the integrated vectors are in was turned about its z axis (cos, sin of the
+        angle): every stored integral is expressed in the new frame, so any window's is."""
+        self._h = type(self._h)((t, c * x - s * y, s * x + c * y, z, w) for t, x, y, z, w in self._h)
+        self._mark = (self._mark[0], c * self._mark[1] - s * self._mark[2], s * self._mark[1] + c * self._mark[2],
+                      self._mark[3], self._mark[4])
+
     def advance(self, dt: float) -> None:
         """Time passes without a sample (the integral and the time sampled hold)."""
         self._push(0.0, 0.0, 0.0, 0.0, dt)
@@ -473,6 +484,16 @@ class AveragedGpsGravity:
         self.age_s = math.inf  # since the last GPS acceleration
         self.down_b = None  # the gravity direction in body axes the last one implied
         self._delayed = DelayedIntegral.for_gps(self.delay_s, self.timeout_s) if self.delay_s > 0.0 else None
+
+    def turned(self, angle_rad: float) -> None:
+        """The filter's earth frame was turned about the vertical by ``angle_rad`` (a heading
+        re-alignment): the specific force integrated in it so far is turned with it (the held
+        body-axes direction is not affected)."""
+        c, s = math.cos(angle_rad), math.sin(angle_rad)
+        r = self.ra_sum
+        self.ra_sum = (c * r[0] - s * r[1], s * r[0] + c * r[1], r[2])
+        if self._delayed is not None:
+            self._delayed.turned(c, s)
 
     def active(self, accel_ref, dt: float) -> bool:
         """Whether this sample is in GPS mode (a GPS acceleration now or within the timeout)."""
@@ -621,14 +642,18 @@ class StreamingAttitudeFilter:
             self._aligned_s += dt
         if m is not None and self._aligned and not self._heading_known and self._aligned_s > ALIGN_MAG_WAIT_S:
             # the first magnetometer sample long after the start (a compass that came up late):
-            # turn the heading onto it and keep the tilt the filter has flown, and its state
+            # turn the heading onto it and keep the tilt the filter has flown, and its state;
+            # never a re-alignment on this sample's accelerometer (a reading along the vertical,
+            # which has no heading, waits for the next)
             turn = heading_turn(self.q_nb, m, self._mag_ref_n)
             if turn is not None:
                 self.turn_heading(turn)
                 self._heading_known = True
                 self._mag_ref_norm = mn
                 c["heading_late"] += 1
-        if not self._aligned or (not self._heading_known and m is not None):
+            else:
+                m = None
+        elif not self._aligned or (not self._heading_known and m is not None):
             res = initial_alignment(a, m, self._mag_ref_n)
             if res is not None and (not self._aligned or res[1]):
                 self._set_attitude(res[0])

@@ -351,6 +351,24 @@ class DcmFilter(StreamingAttitudeFilter):
         s = self._state
         self._state = s._replace(R=quat_to_rows(q_nb), omega_P=_Z3, omega_yaw_P=_Z3)
 
+    def turn_heading(self, delta_rad: float) -> None:
+        """Turn the attitude about the earth's vertical by ``delta_rad`` (a heading re-alignment):
+        ``R <- Rz(delta) R``; the averaged GPS window's earth-frame integral turns with it; the
+        tilt correction ``omega_P`` (body axes: the same after the turn) is kept, in the GPS mode
+        the one computed on the last fix and held to the next (before session 8 a turn zeroed it,
+        so a re-alignment cost up to a GPS interval of tilt correction); the heading correction
+        ``omega_yaw_P`` is dropped (what it corrected is what the turn sets)."""
+        c, s_ = math.cos(delta_rad), math.sin(delta_rad)
+        st = self._state
+        r = st.R
+        ra = st.ra_sum
+        self._state = st._replace(
+            R=(c * r[0] - s_ * r[3], c * r[1] - s_ * r[4], c * r[2] - s_ * r[5],
+               s_ * r[0] + c * r[3], s_ * r[1] + c * r[4], s_ * r[2] + c * r[5], r[6], r[7], r[8]),
+            ra_sum=(c * ra[0] - s_ * ra[1], s_ * ra[0] + c * ra[1], ra[2]), omega_yaw_P=_Z3)
+        if self._delayed is not None:
+            self._delayed.turned(c, s_)
+
     def _step(self, gyro, accel, mag, dt, accel_ref) -> int:
         d = self._delayed
         window = None

@@ -438,6 +438,7 @@ class FerrareseFilter:
         P[:4, :] = L @ P[:4, :]
         P[:, :4] = P[:, :4] @ L.T
         self._P = P
+        self._gps.turned(delta_rad)  # its earth-frame integral turns with the frame
 
     def release_vertical_gyro_bias(self, std_rad_s: float | None = None) -> None:
         """Forget what the filter has learnt about the gyro bias about body z (its heading rate

@@ -212,6 +212,11 @@ class MadgwickFilter(StreamingAttitudeFilter):
     def _set_attitude(self, q_nb) -> None:
         self._q = _to_magnetic(self.params, q_nb)
 
+    def turn_heading(self, delta_rad: float) -> None:
+        """As the base class, and the GPS window's earth-frame integral turns with the frame."""
+        super().turn_heading(delta_rad)
+        self._gps.turned(delta_rad)
+
     def _step(self, gyro, accel, mag, dt, accel_ref) -> int:
         p = self.params
         if p.mag_hold_s > 0.0:

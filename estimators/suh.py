@@ -466,6 +466,7 @@ class SuhFilter:
         """Turn the attitude estimate about the earth's vertical by ``delta_rad`` (a heading
         re-alignment, e.g. when the magnetometer calibration starts); the rest of the state stays."""
         self._q = np.array(yaw_turned(self._q, delta_rad))
+        self._gps.turned(delta_rad)  # its earth-frame integral turns with the frame
 
     def release_vertical_gyro_bias(self, std_rad_s: float | None = None) -> None:
         """Forget what the filter has learnt about the gyro bias about body z, the sensor axis

@@ -372,7 +372,7 @@ class EstimatorCore:
           std above the per-axis noise), its largest 1-sigma below MAG_START_SIGMA_T, and no
           mirror solution that fits as well (a level yaw turn has one: the data cannot choose);
         * else the linear step, when ``linear_start`` passes it: its implied field norm within
-          50 % of |H| and above |b| (readings from one attitude fit a noise-sized sphere), its
+          50 % of |H| (readings from one attitude fit a noise-sized sphere), its
           residual noise (the same rule), and its 1-sigma ``|H| sigma / (spread sqrt(N))`` below
           MAG_START_SIGMA_T (session 8: before, the 1-sigma alone, which a real log at rest
           passed with a 48 uT "hard iron")."""

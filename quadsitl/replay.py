@@ -246,8 +246,19 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         mean[name] = {ax: math.degrees(float(np.mean(d[:, j]))) if d.shape[0] else math.nan
                       for j, ax in enumerate(AXES)}
     notes = []
-    if "mag" not in {e.kind for e in stream.events}:
+    kinds = {e.kind for e in stream.events}
+    if "mag" not in kinds:
         notes.append("no usable magnetometer sample in the log: yaw is gyro-only and drifts from its start at 0")
+        if config.gps_accel:
+            notes.append("--gps-accel had no effect: without a compass the filters' heading is unknown, and an "
+                         "earth-frame acceleration is not turned into body axes through an unknown heading")
+    elif config.mag_calibration == "crassidis" and config.mag_offsets_t is None and not any(
+            k in core.counters for k in ("mag_start_known_norm", "mag_start_linear")):
+        refused = {k.rsplit("_", 1)[-1]: v for k, v in core.counters.items() if k.startswith("mag_start_linear_")}
+        why = ", ".join(f"{k} {v}" for k, v in sorted(refused.items())) or "not enough spread of attitudes"
+        notes.append(f"the in-flight compass calibration never started (fits refused: {why}; the residual rule "
+                     f"assumes {config.mag_noise_std_t * 1e6:g} uT of noise): the filters used the log's field as "
+                     "logged (an autopilot logs it already calibrated)")
     if t.size > 1:
         rate = 1.0 / float(np.median(np.diff(t)))
         notes.append(f"IMU rate {rate:.1f} Hz (the filters are tuned for 250 Hz)")
@@ -256,7 +267,7 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         notes.append(f"nothing scored: the IMU spans {span:.1f} s" + (f", all of it inside --skip {skip:g} s" if span < skip
                      else ", and no reference attitude falls inside the window") + (
                      f"; a smaller --skip (e.g. {max(0.0, math.floor(span / 4)):g}) scores the rest" if span < skip else ""))
-    if trim is not None:
+    if trim is not None and any(v != 0.0 for v in trim):
         notes.append(f"board trim AHRS_TRIM_X/Y/Z {' / '.join(f'{math.degrees(v):.2f}' for v in trim)} deg "
                      "applied to our attitudes (the autopilot reports the vehicle's)")
     ref_name = {"dataflash": "ATT", "ulog": "vehicle_attitude"}.get(stream.kind, "ATTITUDE")

@@ -174,3 +174,74 @@ def test_no_vertical_gyro_bias_learning_without_a_compass(name):
             worst = max(worst, abs((r_nb @ (f.gyro_bias_b - bias))[2]))
     assert f.counters["aligned_without_mag"] == 1
     assert worst < 0.05, (name, worst)
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.3], ids=["on-time", "delayed"])
+@pytest.mark.parametrize("name", ["dcm", "madgwick", "suh", "ferrarese"])
+def test_heading_turn_is_a_change_of_earth_frame(name, delay_s):
+    # Equivariance: a filter turned about the vertical by d in the middle of a GPS interval, and
+    # fed from then on the GPS accelerations turned by d (the same world in a frame turned by d),
+    # must give the unturned filter's attitude turned by d, to rounding. It fails if a turn drops
+    # a correction held between fixes (DCM's omega_P, zeroed before session 8) or leaves an
+    # earth-frame integral of the averaged GPS window (ra_sum, the delayed window's history) in
+    # the old frame. No compass: the earth field would not be turned with the world.
+    from estimators.common import yaw_turned
+
+    t = np.arange(0.0, 20.0, DT)
+    q = sinusoid_attitude(t, amp_rad=(math.radians(10), math.radians(8), math.radians(30)),
+                          freq_hz=(0.13, 0.09, 0.05), offset_rad=(0.0, 0.0, 0.7))
+    a_n = np.column_stack([2.5 * np.sin(2 * np.pi * 0.11 * t), 2.0 * np.cos(2 * np.pi * 0.07 * t), np.zeros_like(t)])
+    imu = synth_imu(t, q, a_n=a_n, rng=np.random.default_rng(9), gyro_noise=0.003, accel_noise=0.05)
+    fix = np.arange(len(t)) % 50 == 0  # 5 Hz GPS accelerations, exact
+    k_turn, d = int(np.argmin(np.abs(t - 9.33))), 0.6  # mid-interval (fixes every 0.2 s)
+    kw = dict(use_gps_accel=True, gps_accel_average=True, gps_delay_s=delay_s)
+    make = {"dcm": lambda: dcm.DcmFilter(dcm.DcmParams(**kw), q0=q[0]),
+            "madgwick": lambda: madgwick.MadgwickFilter(madgwick.MadgwickParams(**kw), q0=q[0]),
+            "suh": lambda: suh.SuhFilter(suh.SuhParams(**kw), q0=q[0]),
+            "ferrarese": lambda: ferrarese.FerrareseFilter(ferrarese.FerrareseParams(**kw), q0=q[0])}[name]
+    a, b = make(), make()
+    c, s = math.cos(d), math.sin(d)
+    worst = 0.0
+    for k in range(len(t)):
+        ref = a_n[k] if fix[k] and k > 0 else None
+        a.update(imu.gyro_b[k], imu.accel_b[k], None, DT, ref)
+        if k == k_turn:
+            b.turn_heading(d)
+        ref_b = None if ref is None else (np.array([c * ref[0] - s * ref[1], s * ref[0] + c * ref[1], ref[2]])
+                                          if k > k_turn else ref)
+        b.update(imu.gyro_b[k], imu.accel_b[k], None, DT, ref_b)
+        if k > k_turn:
+            qa = np.array(yaw_turned(a.q_nb, d))
+            qb = b.q_nb
+            worst = max(worst, min(np.abs(qa - qb).max(), np.abs(qa + qb).max()))
+    # to rounding: 1e-6 in the quaternion. Measured below 1e-9 but for Madgwick, 5e-7 (its
+    # normalised gradient step amplifies rounding where the gradient is small); the two
+    # mistakes above give 1.5e-4 (DCM's omega_P zeroed) to 2.5e-2 (Madgwick's window unturned)
+    assert worst < 1e-6, (name, delay_s, worst)
+
+
+@pytest.mark.parametrize("name", ["suh", "ferrarese"])
+def test_the_dropped_bias_direction_is_the_earth_vertical(name):
+    # The rule above, step by step: with the heading unknown, each update's gyro-bias change has
+    # no part along the estimated earth down axis in body axes (R_nb' e_down), at tilts of
+    # 20-30 deg where that axis is far from body z, and with a vertical bias present (a test with
+    # a zero vertical bias cannot tell body z from the earth's vertical). The axis used is the
+    # predicted attitude's, one gyro step from the one read here: |db . d| / |db| below 0.01
+    # (measured 4e-4 and 4e-5; body z or the transposed matrix: 0.5-0.95).
+    t = np.arange(0.0, 20.0, DT)
+    q = sinusoid_attitude(t, amp_rad=(math.radians(5), math.radians(5), math.radians(30)), freq_hz=(0.11, 0.07, 0.03),
+                          offset_rad=(math.radians(20), math.radians(-18), 0.0))
+    a_n = np.column_stack([2.0 * np.sin(2 * np.pi * 0.05 * t), 2.0 * np.cos(2 * np.pi * 0.04 * t), np.zeros_like(t)])
+    imu = synth_imu(t, q, a_n=a_n, rng=np.random.default_rng(4), gyro_noise=0.003, accel_noise=0.05,
+                    gyro_bias_b=(0.004, -0.003, 0.01))
+    f = FILTERS[name]()
+    worst, n = 0.0, 0
+    for k in range(len(t)):
+        b0, q0 = f.gyro_bias_b, f.q_nb
+        f.update(imu.gyro_b[k], imu.accel_b[k], None, DT)
+        db = f.gyro_bias_b - b0
+        if f.counters["aligned_without_mag"] and k > 0 and np.linalg.norm(db) > 1e-12:
+            d = Rotation.from_quat(np.roll(q0, -1)).as_matrix()[2]  # R_nb's third row: down in body
+            worst = max(worst, abs(db @ d) / np.linalg.norm(db))
+            n += 1
+    assert n > 1000 and worst < 0.01, (name, n, worst)

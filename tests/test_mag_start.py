@@ -289,4 +289,10 @@ def test_linear_start_on_a_cone_and_with_more_noise_than_configured():
         b, sigma, status = linear_start(cone_readings(n, rng), H_T, NOISE_T, MAG_START_SIGMA_T)
         assert status == "ok" and sigma < MAG_START_SIGMA_T
         assert np.max(np.abs(b - B_TRUE)) < 0.2e-6, b - B_TRUE
+    # a hard iron larger than the field (86 uT; ArduPilot's COMPASS_OFFS_MAX allows 180) is a
+    # hard iron all the same: the fit is as good (the sphere's centre does not care)
+    big = np.array([50e-6, -40e-6, 55e-6])
+    b, sigma, status = linear_start(cone_readings(400, rng, b=big), H_T, NOISE_T, MAG_START_SIGMA_T)
+    assert status == "ok" and np.max(np.abs(b - big)) < 0.2e-6, (status, b - big)
+    for n in (200, 1000):
         assert linear_start(cone_readings(n, rng, noise=5 * NOISE_T), H_T, NOISE_T, MAG_START_SIGMA_T)[2] == "residual"

@@ -49,6 +49,11 @@ def _fmt(x: float) -> str:
 @click.option("--gps-delay", "gps_delay_s", type=click.FloatRange(0.0, 2.0), default=0.0, show_default=True,
               help="Age of each GPS fix when it arrives, s, as `estimate --gps-delay` (give the live run's "
                    "value for the bit-for-bit check).")
+@click.option("--mag-noise", "mag_noise_ut", type=click.FloatRange(min=0.0, min_open=True), default=0.1,
+              show_default=True,
+              help="Per-axis magnetometer noise, uT, that the in-flight compass calibration's start rules "
+                   "assume (0.1: the simulated HMR3300). A real compass is often noisier (PX4's sample log: "
+                   "0.7); with the default its fits are refused and the field is used as logged.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
               help="Write replay_attitude.png (the filters and the reference over time) and replay_error.png "
                    "(each filter minus the reference) into this directory (needs matplotlib: "
@@ -56,7 +61,7 @@ def _fmt(x: float) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, params_files, tuning, gps_accel,
-            gyro_cal_s, compass_offsets, gps_delay_s, out_dir, as_json, quiet):
+            gyro_cal_s, compass_offsets, gps_delay_s, mag_noise_ut, out_dir, as_json, quiet):
     """Replay FILE (our own .tlog, an ArduPilot .tlog, a DataFlash .bin or a PX4 ULog .ulg) through the estimators.
 
     Our tlogs: RMSE against the recorded truth and a float32 bit-for-bit check against the
@@ -86,7 +91,7 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
         params = params_with_gps_delay(params, position, gps_delay_s, _names(attitude))
         cfg = CoreConfig(attitude=_names(attitude), position=position, declination_deg=declination_deg,
                          params=params, gps_accel=gps_accel, rest_calibration_s=gyro_cal_s, mag_offsets_t=offsets,
-                         mag_soft_iron_m=soft)
+                         mag_soft_iron_m=soft, mag_noise_std_t=mag_noise_ut * 1e-6)
     except ValueError as exc:
         click.echo(f"quadsitl replay: {exc}", err=True)
         sys.exit(2)
