@@ -42,6 +42,15 @@ def _shade_unscored(ax, t, scored) -> None:
         ax.axvspan(t[a], t[min(b, t.size - 1)], color="0.9", zorder=0, lw=0)
 
 
+def _finish(plt, fig, axs, title: str, path: str) -> str:
+    axs[0].set_title(title, fontsize=10)
+    axs[-1].set_xlabel("s from the first IMU sample")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_replay(res, out_dir) -> list:
     """Write the two figures of ``res`` (a :class:`quadsitl.replay.ReplayResult` with ``series``)
     into ``out_dir`` (created); returns their paths."""
@@ -75,13 +84,7 @@ def plot_replay(res, out_dir) -> list:
         ax.set_ylabel(f"{axes_names[j]}, deg")
         ax.grid(alpha=0.3)
     axs[0].legend(loc="upper right", fontsize=8, ncol=3)
-    axs[0].set_title(title + " (grey: not scored)", fontsize=10)
-    axs[-1].set_xlabel("s from the first IMU sample")
-    fig.tight_layout()
-    p = os.path.join(out_dir, "replay_attitude.png")
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_finish(plt, fig, axs, title + " (grey: not scored)", os.path.join(out_dir, "replay_attitude.png")))
 
     fig, axs = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
     for j, ax in enumerate(axs):
@@ -94,11 +97,6 @@ def plot_replay(res, out_dir) -> list:
         ax.set_ylabel(f"{axes_names[j]} error, deg")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8, ncol=2)
-    axs[0].set_title(f"{title}: estimate minus {ref_name} (grey: not scored)", fontsize=10)
-    axs[-1].set_xlabel("s from the first IMU sample")
-    fig.tight_layout()
-    p = os.path.join(out_dir, "replay_error.png")
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_finish(plt, fig, axs, f"{title}: estimate minus {ref_name} (grey: not scored)",
+                         os.path.join(out_dir, "replay_error.png")))
     return paths
