@@ -24,14 +24,16 @@ from estimators.base import MIN_ACCEL_NORM, check_dt
 from estimators.triad import DegenerateObservation, triad_quat
 from quadsitl.frames import GRAVITY, mag_field_ned
 
-COUNTER_KEYS = ("updates", "nonfinite", "freefall", "mag_zero", "mag_rejected", "state_reset", "heading_late")
+COUNTER_KEYS = ("updates", "nonfinite", "freefall", "mag_zero", "mag_rejected", "state_reset", "heading_late",
+                "heading_stale")
 """``updates``: samples that stepped the filter (alignment included); ``nonfinite``: samples
 rejected whole; ``freefall``: accelerometer correction skipped (norm below MIN_ACCEL_NORM, or
 the GPS-corrected gravity observation that small); ``mag_zero``: magnetometer sample of zero
 norm, or below ``MAG_MIN_RATIO`` of the near-zero policy's reference (``mag_floor``), ignored; ``mag_rejected``: magnetometer sample refused by the disturbance gate;
 ``state_reset``: a step whose result was not a valid attitude and was undone; ``heading_late``:
-the first magnetometer sample came more than ``ALIGN_MAG_WAIT_S`` after the alignment and the
-heading was turned onto it."""
+a field sample came while the heading was unknown, more than ``ALIGN_MAG_WAIT_S`` after the
+alignment, and the heading was turned onto it; ``heading_stale``: no field sample used for
+``MAG_STALE_S``, the heading counted as unknown again."""
 
 MAG_MIN_RATIO = 0.1
 """A magnetometer sample whose norm is below this fraction of the filter's reference norm is
@@ -289,6 +291,13 @@ def canonical_quat_v(q: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- alignment
+
+MAG_STALE_S = 5.0
+"""s without a field sample used after which a filter's heading counts as unknown again (all four):
+the GPS-acceleration correction stops, Suh and Ferrarese stop learning the vertical gyro bias, and
+the next field sample turns the heading onto it (``heading_late``). A filter started from ``q0``
+with no compass at all never goes stale (it never had a field). Session 8's review: a compass
+that dropped out left the heading 'known' while it drifted ~15 deg in 26 s."""
 
 ALIGN_MAG_WAIT_S = 1.0
 """s a filter that needs a magnetometer sample to start (Suh, Ferrarese) waits for one, from its
@@ -573,6 +582,7 @@ class StreamingAttitudeFilter:
         self._heading_known = False
         self._aligned = False
         self._aligned_s = 0.0  # s since the (last) alignment
+        self._field_age_s = -math.inf  # s since the last field sample used (-inf: none yet, never stale)
         if q0 is not None:
             q = np.asarray(q0, dtype=float)
             if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) == 0.0:
@@ -640,19 +650,33 @@ class StreamingAttitudeFilter:
                 m = None
         if self._aligned:
             self._aligned_s += dt
+            self._field_age_s += dt
+        if self._heading_known and self._field_age_s > MAG_STALE_S:
+            # no field sample used for MAG_STALE_S (a compass that dropped out, or one the gate
+            # refuses): the heading is the gyro's again, and treated as unknown
+            self._heading_known = False
+            c["heading_stale"] += 1
+        gated = False
         if m is not None and self._aligned and not self._heading_known and self._aligned_s > ALIGN_MAG_WAIT_S:
-            # the first magnetometer sample long after the start (a compass that came up late):
+            # a field sample long after the start (a compass that came up late, or came back):
             # turn the heading onto it and keep the tilt the filter has flown, and its state;
             # never a re-alignment on this sample's accelerometer (a reading along the vertical,
-            # which has no heading, waits for the next)
-            turn = heading_turn(self.q_nb, m, self._mag_ref_n)
-            if turn is not None:
-                self.turn_heading(turn)
-                self._heading_known = True
-                self._mag_ref_norm = mn
-                c["heading_late"] += 1
-            else:
+            # which has no heading, waits for the next). A compass that came back passes the
+            # disturbance gate first (it has a reference norm by then)
+            gated = not math.isnan(self._mag_ref_norm)
+            if gated and not self._mag_accept(m, mn):
+                c["mag_rejected"] += 1
                 m = None
+            else:
+                turn = heading_turn(self.q_nb, m, self._mag_ref_n)
+                if turn is not None:
+                    self.turn_heading(turn)
+                    self._heading_known = True
+                    if math.isnan(self._mag_ref_norm):
+                        self._mag_ref_norm = mn
+                    c["heading_late"] += 1
+                else:
+                    m = None
         elif not self._aligned or (not self._heading_known and m is not None):
             res = initial_alignment(a, m, self._mag_ref_n)
             if res is not None and (not self._aligned or res[1]):
@@ -666,9 +690,11 @@ class StreamingAttitudeFilter:
             if not self._aligned:
                 c["freefall"] += 1
                 return
-        if m is not None and not self._mag_accept(m, mn):
+        if m is not None and not gated and not self._mag_accept(m, mn):
             c["mag_rejected"] += 1
             m = None
+        if m is not None:
+            self._field_age_s = 0.0
         if norm3(a) < MIN_ACCEL_NORM:
             c["freefall"] += 1
             a = None

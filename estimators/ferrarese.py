@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay  # noqa: F401
-from estimators.common import ALIGN_MAG_WAIT_S, AveragedGpsGravity, StaticMonitor, heading_turn, initial_alignment
+from estimators.common import ALIGN_MAG_WAIT_S, MAG_STALE_S, AveragedGpsGravity, StaticMonitor
+from estimators.common import heading_turn, initial_alignment
 from estimators.common import mag_floor, norm3, quat_to_rows, release_direction
 from estimators.common import released_var as _released_var
 from quadsitl.frames import GRAVITY, IDENTITY_Q, mag_field_ned
@@ -400,6 +401,7 @@ class FerrareseFilter:
             "unaligned": 0,
             "aligned_without_mag": 0,
             "heading_late": 0,
+            "heading_stale": 0,
             "triad_degenerate": 0,
             "accel_only": 0,
             "covariance_reset": 0,
@@ -408,6 +410,7 @@ class FerrareseFilter:
         }
         self._static = StaticMonitor()
         self._wait_s = 0.0  # s of usable accelerometer samples waited for a magnetometer sample
+        self._field_age_s = -math.inf  # s since the last field sample used (-inf: none yet, never stale)
         self._heading_known = q0 is not None
         if q0 is None:
             self._q = tuple(IDENTITY_Q.tolist())
@@ -492,6 +495,12 @@ class FerrareseFilter:
             if mn != 0.0:
                 self._mag_age_s = 0.0
             mag_ok = not skip
+        if self._aligned:
+            self._field_age_s += dt
+            if self._heading_known and self._field_age_s > MAG_STALE_S:
+                # no field sample for MAG_STALE_S: the heading is the gyro's again, unknown
+                self._heading_known = False
+                self.counters["heading_stale"] += 1
         if self._aligned and not self._heading_known:
             r = None  # an earth-frame acceleration needs the heading to be turned into body axes
         averaged = p.use_gps_accel and p.gps_accel_average
@@ -527,8 +536,10 @@ class FerrareseFilter:
                     return self.q_nb
             self.counters["unaligned"] += 1
             return self.q_nb
+        if mag_ok:
+            self._field_age_s = 0.0
         if mag_ok and not self._heading_known:
-            # the first field sample after an alignment without one: turn the heading onto it
+            # a field sample after an alignment without one, or after an outage: turn the heading onto it
             turn = heading_turn(self._q, m, self._m_n)
             if turn is not None:
                 self.turn_heading(turn)

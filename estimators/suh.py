@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay, finite_sample  # noqa: F401
-from estimators.common import ALIGN_MAG_WAIT_S, AveragedGpsGravity, StaticMonitor, heading_turn, initial_alignment
+from estimators.common import ALIGN_MAG_WAIT_S, MAG_STALE_S, AveragedGpsGravity, StaticMonitor
+from estimators.common import heading_turn, initial_alignment
 from estimators.common import mag_floor, release_direction, yaw_turned
 from estimators.common import released_var as _released_var
 from estimators.triad import DegenerateObservation, triad_dcm
@@ -430,6 +431,7 @@ class SuhFilter:
             "unaligned": 0,
             "aligned_without_mag": 0,
             "heading_late": 0,
+            "heading_stale": 0,
             "ext_acc": 0,
             "covariance_reset": 0,
             "static_checks": 0,
@@ -438,6 +440,7 @@ class SuhFilter:
         self._static = StaticMonitor()
         self._at_rest = False
         self._wait_s = 0.0  # s of usable accelerometer samples waited for a magnetometer sample
+        self._field_age_s = -math.inf  # s since the last field sample used (-inf: none yet, never stale)
         if q0 is None:
             self._q = IDENTITY_Q.copy()
             self._aligned = False
@@ -524,6 +527,12 @@ class SuhFilter:
             self.counters["nonfinite"] += 1
             return self._q.copy()
         p = self.params
+        if self._aligned:
+            self._field_age_s += dt
+            if self._heading_known and self._field_age_s > MAG_STALE_S:
+                # no field sample for MAG_STALE_S: the heading is the gyro's again, unknown
+                self._heading_known = False
+                self.counters["heading_stale"] += 1
         if self._aligned and not self._heading_known:
             r = None  # an earth-frame acceleration needs the heading to be turned into body axes
         use_ref = p.use_gps_accel and r is not None
@@ -555,8 +564,10 @@ class SuhFilter:
                     return self._q.copy()
             self.counters["unaligned"] += 1
             return self._q.copy()
+        if m_norm:
+            self._field_age_s = 0.0
         if m_norm and not self._heading_known:
-            # the first field sample after an alignment without one: turn the heading onto it
+            # a field sample after an alignment without one, or after an outage: turn the heading onto it
             turn = heading_turn(self._q, m.tolist(), self._m_n)
             if turn is not None:
                 self.turn_heading(turn)

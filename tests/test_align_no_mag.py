@@ -245,3 +245,35 @@ def test_the_dropped_bias_direction_is_the_earth_vertical(name):
             worst = max(worst, abs(db @ d) / np.linalg.norm(db))
             n += 1
     assert n > 1000 and worst < 0.01, (name, n, worst)
+
+
+@pytest.mark.parametrize("name", list(FILTERS))
+def test_a_compass_that_drops_out_makes_the_heading_unknown_until_it_returns(name):
+    # compass on from the start, off from 4 s to 20 s, on again. MAG_STALE_S after the last
+    # field sample the heading counts as unknown: a GPS acceleration given only then (12-12.5 s)
+    # is not used, so the run equals the run without it bit for bit. The first sample back turns
+    # the heading onto it: its error right after is at most the tilt error times tan(dip) plus
+    # the reading's noise (0.5 deg), as for a late compass, after a gyro-only drift
+    t = np.arange(0.0, 26.0, DT)
+    q = sinusoid_attitude(t, amp_rad=(math.radians(10), math.radians(5), math.radians(20)),
+                          freq_hz=(0.2, 0.13, 0.05), offset_rad=(0.0, 0.0, YAW0))
+    imu = synth_imu(t, q, rng=np.random.default_rng(6), gyro_noise=0.003, accel_noise=0.02, mag_noise=0.002,
+                    gyro_bias_b=(0.0, 0.0, 0.01))  # a vertical bias the gyro-only heading drifts by
+    has_mag = ((t < 4.0) | (t >= 20.0)) & (np.arange(len(t)) % 31 == 0)
+    ref_on = (t >= 12.0) & (t < 12.5)
+    with_ref, without = GPS_PARAMS[name](), GPS_PARAMS[name]()
+    out_a, out_b = np.empty((len(t), 4)), np.empty((len(t), 4))
+    for k in range(len(t)):
+        m = imu.mag_b[k] if has_mag[k] else None
+        with_ref.update(imu.gyro_b[k], imu.accel_b[k], m, DT, (1.0, 0.5, 0.0) if ref_on[k] else None)
+        without.update(imu.gyro_b[k], imu.accel_b[k], m, DT)
+        out_a[k], out_b[k] = with_ref.q_nb, without.q_nb
+    c = without.counters
+    assert c["heading_stale"] == 1 and c["heading_late"] == 1, c
+    assert np.array_equal(out_a, out_b)
+    k_back = int(np.argmax(has_mag & (t >= 20.0)))
+    tilt = np.degrees(tilt_error(out_b, q))
+    head = np.degrees(np.abs(heading_error(out_b, q)))
+    # (the 16 s on the gyro alone drifted 2-6 deg for DCM, Madgwick, Ferrarese; Suh had learnt
+    # the 0.01 rad/s vertical bias in the first 4 s and drifted 0.4)
+    assert head[k_back] < tilt[k_back - 1] * math.tan(math.radians(60.7)) + 0.5, (name, head[k_back - 1], head[k_back])
