@@ -58,6 +58,7 @@ class ReplayResult:
     notes: list = field(default_factory=list)
     board_trim_deg: tuple | None = None  # ArduPilot's AHRS_TRIM_X/Y/Z applied to our attitudes before the comparison
     attitude_mean_deg: dict | None = None  # real logs: the mean of (ours - autopilot's) per filter and axis
+    filter_counters: dict = field(default_factory=dict)  # each attitude filter's own counters at the end
     series: dict | None = field(default=None, repr=False)
     """The time series behind the scores, for plots (not in :meth:`as_dict`): ``t_s`` (N,) s from
     the first IMU sample, ``reference_deg`` (N, 3) roll/pitch/yaw of the truth or the autopilot's
@@ -162,7 +163,7 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
                            for name in names},
         position_rmse_m={ax: _rms(pos_err[:, j]) for j, ax in enumerate(NED_AXES)},
         answers=answers, declination_deg=math.degrees(core.declination_rad),
-        declination_source=core.declination_source, core_counters=dict(core.counters), notes=notes,
+        declination_source=core.declination_source, core_counters=dict(core.counters), filter_counters={k: dict(f.counters) for k, f in core.filters.items()}, notes=notes,
         series={"t_s": t_rel, "reference_deg": np.degrees(true_e),
                 "estimate_deg": {name: np.degrees(v) for name, v in est_e.items()},
                 "scored": np.isfinite(pos_err[:, 0])},
@@ -276,7 +277,7 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         duration_s=float(t[-1] - t[0]) if t.size else 0.0, skip_s=skip, until_s=until_s, compared_samples=int(np.sum(keep)),
         attitude_rmse_deg=rmse, position_rmse_m=None, answers=None,
         declination_deg=math.degrees(core.declination_rad), declination_source=core.declination_source,
-        core_counters=dict(core.counters), sources={k: v for k, v in stream.sources.items()},
+        core_counters=dict(core.counters), filter_counters={k: dict(f.counters) for k, f in core.filters.items()}, sources={k: v for k, v in stream.sources.items()},
         vehicle=stream.vehicle, notes=notes,
         board_trim_deg=None if trim is None else tuple(math.degrees(v) for v in trim), attitude_mean_deg=mean,
         series={"t_s": rel, "reference_deg": np.degrees(ref_at), "estimate_deg": est_deg, "scored": keep},

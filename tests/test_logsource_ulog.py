@@ -343,3 +343,17 @@ def test_protocol_recognises_ulog_and_hands_it_to_the_wiring():
     # where the reader is, instead of failing on it as a tlog
     with pytest.raises(LogFormatError, match="quadsitl.ulog"):
         protocol_open_log(_real())
+
+
+def test_a_field_sample_at_an_imu_time_comes_before_that_imu_sample(tmp_path, monkeypatch):
+    # the stream's promise (SensorStream, docs/replay.md): at a tie a mag / baro / GPS sample
+    # comes before the IMU sample of the same time, so replay puts it into that IMU sample's call
+    # (the sample log has no ties; the session-8 review found the order untested)
+    k = np.arange(0, N, 25)
+    vm = {"timestamp": TS[k], **_fields("magnetometer_ga", np.tile([0.2, 0.0, 0.4], (k.size, 1)))}
+    s = _synthetic(monkeypatch, tmp_path, {"sensor_combined": _sensor_combined(), "vehicle_magnetometer": vm})
+    kinds_at = {}
+    for e in s.events:
+        kinds_at.setdefault(e.t_s, []).append(e.kind)
+    ties = [v for v in kinds_at.values() if "mag" in v and "imu" in v]
+    assert len(ties) == k.size and all(v.index("mag") < v.index("imu") for v in ties)

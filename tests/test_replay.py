@@ -193,6 +193,11 @@ def test_erle_loiter_vs_att():
         v = res.attitude_rmse_deg[name]
         assert v["roll"] < 5.0 and v["pitch"] < 5.0, (name, v)
         assert math.isfinite(v["yaw"])
+    # the filters say how they started (the core rebuilds them after the log's 23 s gap: these
+    # are the counters of the filters of the last start)
+    for name in ("suh", "ferrarese"):
+        assert res.filter_counters[name]["aligned_without_mag"] == 1
+        assert res.filter_counters[name]["heading_late"] == 0
 
 
 def test_ardupilot_board_trim_is_applied_with_its_sign():
