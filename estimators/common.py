@@ -581,8 +581,9 @@ class StreamingAttitudeFilter:
         self._mag_floor_age_s = 0.0  # s since the last non-zero magnetometer reading
         self._heading_known = False
         self._aligned = False
-        self._aligned_s = 0.0  # s since the (last) alignment
-        self._field_age_s = -math.inf  # s since the last field sample used (-inf: none yet, never stale)
+        self._t = 0.0  # s of samples since the filter was made
+        self._t_aligned = 0.0  # s, the (last) alignment
+        self._t_field = math.inf  # s, the last field sample used (inf: none yet, never stale)
         if q0 is not None:
             q = np.asarray(q0, dtype=float)
             if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) == 0.0:
@@ -648,53 +649,53 @@ class StreamingAttitudeFilter:
             if skip:
                 c["mag_zero"] += 1
                 m = None
-        if self._aligned:
-            self._aligned_s += dt
-            self._field_age_s += dt
-        if self._heading_known and self._field_age_s > MAG_STALE_S:
+        t = self._t + dt  # s since the filter was made (one clock for the ages below)
+        self._t = t
+        if self._heading_known and t - self._t_field > MAG_STALE_S:
             # no field sample used for MAG_STALE_S (a compass that dropped out, or one the gate
             # refuses): the heading is the gyro's again, and treated as unknown
             self._heading_known = False
             c["heading_stale"] += 1
         gated = False
-        if m is not None and self._aligned and not self._heading_known and self._aligned_s > ALIGN_MAG_WAIT_S:
-            # a field sample long after the start (a compass that came up late, or came back):
-            # turn the heading onto it and keep the tilt the filter has flown, and its state;
-            # never a re-alignment on this sample's accelerometer (a reading along the vertical,
-            # which has no heading, waits for the next). A compass that came back passes the
-            # disturbance gate first (it has a reference norm by then)
-            gated = not math.isnan(self._mag_ref_norm)
-            if gated and not self._mag_accept(m, mn):
-                c["mag_rejected"] += 1
-                m = None
-            else:
-                turn = heading_turn(self.q_nb, m, self._mag_ref_n)
-                if turn is not None:
-                    self.turn_heading(turn)
-                    self._heading_known = True
-                    if math.isnan(self._mag_ref_norm):
-                        self._mag_ref_norm = mn
-                    c["heading_late"] += 1
-                else:
+        if not (self._aligned and self._heading_known):
+            if m is not None and self._aligned and t - self._t_aligned > ALIGN_MAG_WAIT_S:
+                # a field sample long after the start (a compass that came up late, or came
+                # back): turn the heading onto it and keep the tilt the filter has flown, and its
+                # state; never a re-alignment on this sample's accelerometer (a reading along
+                # the vertical, which has no heading, waits for the next). A compass that came
+                # back passes the disturbance gate first (it has a reference norm by then)
+                gated = not math.isnan(self._mag_ref_norm)
+                if gated and not self._mag_accept(m, mn):
+                    c["mag_rejected"] += 1
                     m = None
-        elif not self._aligned or (not self._heading_known and m is not None):
-            res = initial_alignment(a, m, self._mag_ref_n)
-            if res is not None and (not self._aligned or res[1]):
-                self._set_attitude(res[0])
-                self._aligned = True
-                self._aligned_s = 0.0
-                self._heading_known = res[1]
-                if res[1]:
-                    self._mag_ref_norm = mn
-                return
-            if not self._aligned:
-                c["freefall"] += 1
-                return
+                else:
+                    turn = heading_turn(self.q_nb, m, self._mag_ref_n)
+                    if turn is not None:
+                        self.turn_heading(turn)
+                        self._heading_known = True
+                        if math.isnan(self._mag_ref_norm):
+                            self._mag_ref_norm = mn
+                        c["heading_late"] += 1
+                    else:
+                        m = None
+            elif not self._aligned or m is not None:
+                res = initial_alignment(a, m, self._mag_ref_n)
+                if res is not None and (not self._aligned or res[1]):
+                    self._set_attitude(res[0])
+                    self._aligned = True
+                    self._t_aligned = t
+                    self._heading_known = res[1]
+                    if res[1]:
+                        self._mag_ref_norm = mn
+                    return
+                if not self._aligned:
+                    c["freefall"] += 1
+                    return
         if m is not None and not gated and not self._mag_accept(m, mn):
             c["mag_rejected"] += 1
             m = None
         if m is not None:
-            self._field_age_s = 0.0
+            self._t_field = t
         if norm3(a) < MIN_ACCEL_NORM:
             c["freefall"] += 1
             a = None
