@@ -687,6 +687,7 @@ class StreamingAttitudeFilter:
                     self._heading_known = res[1]
                     if res[1]:
                         self._mag_ref_norm = mn
+                        self._t_field = t
                     return
                 if not self._aligned:
                     c["freefall"] += 1

@@ -523,6 +523,7 @@ class FerrareseFilter:
                     self._q = _canonical(triad_from_bases(_basis(down_b, m, p.triad_min_sin), nb))
                     self._aligned = True
                     self._heading_known = True
+                    self._field_age_s = 0.0
                     return self.q_nb
                 except _Degenerate:
                     pass

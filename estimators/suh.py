@@ -551,6 +551,7 @@ class SuhFilter:
                     self._q = triad_alignment(a, m, self._m_n, r if use_ref else None)
                     self._aligned = True
                     self._heading_known = True
+                    self._field_age_s = 0.0
                     return self._q.copy()
                 except DegenerateObservation:
                     pass

@@ -277,3 +277,15 @@ def test_a_compass_that_drops_out_makes_the_heading_unknown_until_it_returns(nam
     # (the 16 s on the gyro alone drifted 2-6 deg for DCM, Madgwick, Ferrarese; Suh had learnt
     # the 0.01 rad/s vertical bias in the first 4 s and drifted 0.4)
     assert head[k_back] < tilt[k_back - 1] * math.tan(math.radians(60.7)) + 0.5, (name, head[k_back - 1], head[k_back])
+
+
+@pytest.mark.parametrize("name", list(FILTERS))
+def test_a_compass_that_stops_after_the_alignment_goes_stale(name):
+    # one field sample only, the first (the TRIAD alignment): it counts as the last one used
+    t = np.arange(0.0, 8.0, DT)
+    q = sinusoid_attitude(t, amp_rad=(0.1, 0.1, 0.0), freq_hz=(0.2, 0.13, 0.0), offset_rad=(0.0, 0.0, YAW0))
+    imu = synth_imu(t, q, rng=np.random.default_rng(8), gyro_noise=0.003, accel_noise=0.02, mag_noise=0.002)
+    f = FILTERS[name]()
+    for k in range(len(t)):
+        f.update(imu.gyro_b[k], imu.accel_b[k], imu.mag_b[k] if k == 0 else None, DT)
+    assert f.counters["heading_stale"] == 1
