@@ -308,6 +308,26 @@ alignment (all four filters) turns the heading onto it and keeps the tilt and th
 state (:func:`heading_turn`); docs/attitude_filters.md, "Common policies"."""
 
 
+class HeadingAge:
+    """The no-compass bookkeeping Suh's and Ferrarese's streaming filters share (the streaming
+    layer, :class:`StreamingAttitudeFilter`, keeps its own in one clock). The filter holds
+    ``_aligned``, ``_heading_known``, ``_field_age_s`` (s since the last field sample used;
+    -inf: none yet) and ``counters['heading_stale']``."""
+
+    def _age_heading(self, dt: float, accel_ref):
+        """One sample's ageing: MAG_STALE_S without a field sample makes the heading unknown
+        again; returns ``accel_ref``, or None while the heading is unknown (an earth-frame
+        acceleration needs the heading to be turned into body axes)."""
+        if self._aligned:
+            self._field_age_s += dt
+            if self._heading_known and self._field_age_s > MAG_STALE_S:
+                self._heading_known = False  # the heading is the gyro's again
+                self.counters["heading_stale"] += 1
+            if not self._heading_known:
+                return None
+        return accel_ref
+
+
 def heading_turn(q_nb, mag_b, mag_ref_n_unit=(1.0, 0.0, 0.0)):
     """The turn about the earth's down axis (rad, in (-pi, pi]) after which the attitude ``q_nb``
     puts the reading ``mag_b`` (body, any unit) on the reference field's horizontal direction

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay  # noqa: F401
-from estimators.common import ALIGN_MAG_WAIT_S, MAG_STALE_S, AveragedGpsGravity, StaticMonitor
+from estimators.common import ALIGN_MAG_WAIT_S, AveragedGpsGravity, HeadingAge, StaticMonitor
 from estimators.common import heading_turn, initial_alignment
 from estimators.common import mag_floor, norm3, quat_to_rows, release_direction
 from estimators.common import released_var as _released_var
@@ -367,7 +367,7 @@ def _finite(*vals) -> bool:
     return True
 
 
-class FerrareseFilter:
+class FerrareseFilter(HeadingAge):
     """Streaming Ferrarese EKF (see module docstring). ``q0`` given: start there; ``None``:
     the first sample with a valid accelerometer and magnetometer initialises the state by
     TRIAD (until then ``q_nb`` is the identity, samples counted as ``'unaligned'``); with no
@@ -495,14 +495,7 @@ class FerrareseFilter:
             if mn != 0.0:
                 self._mag_age_s = 0.0
             mag_ok = not skip
-        if self._aligned:
-            self._field_age_s += dt
-            if self._heading_known and self._field_age_s > MAG_STALE_S:
-                # no field sample for MAG_STALE_S: the heading is the gyro's again, unknown
-                self._heading_known = False
-                self.counters["heading_stale"] += 1
-        if self._aligned and not self._heading_known:
-            r = None  # an earth-frame acceleration needs the heading to be turned into body axes
+        r = self._age_heading(dt, r)  # MAG_STALE_S; no GPS acceleration while the heading is unknown
         averaged = p.use_gps_accel and p.gps_accel_average
         if averaged or r is None or not p.use_gps_accel:
             down_n = self._down_n

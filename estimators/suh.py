@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay, finite_sample  # noqa: F401
-from estimators.common import ALIGN_MAG_WAIT_S, MAG_STALE_S, AveragedGpsGravity, StaticMonitor
+from estimators.common import ALIGN_MAG_WAIT_S, AveragedGpsGravity, HeadingAge, StaticMonitor
 from estimators.common import heading_turn, initial_alignment
 from estimators.common import mag_floor, release_direction, yaw_turned
 from estimators.common import released_var as _released_var
@@ -395,7 +395,7 @@ def _vec3(name: str, v) -> np.ndarray:
     return a
 
 
-class SuhFilter:
+class SuhFilter(HeadingAge):
     """Streaming Suh filter (see module docstring). ``q0`` given: start there; ``None``: align
     by TRIAD on the first sample with a valid accelerometer and magnetometer (until then
     ``q_nb`` is the identity and the samples are counted as ``'unaligned'``); with no
@@ -527,14 +527,7 @@ class SuhFilter:
             self.counters["nonfinite"] += 1
             return self._q.copy()
         p = self.params
-        if self._aligned:
-            self._field_age_s += dt
-            if self._heading_known and self._field_age_s > MAG_STALE_S:
-                # no field sample for MAG_STALE_S: the heading is the gyro's again, unknown
-                self._heading_known = False
-                self.counters["heading_stale"] += 1
-        if self._aligned and not self._heading_known:
-            r = None  # an earth-frame acceleration needs the heading to be turned into body axes
+        r = self._age_heading(dt, r)  # MAG_STALE_S; no GPS acceleration while the heading is unknown
         use_ref = p.use_gps_accel and r is not None
         a_norm = math.hypot(*a.tolist())
         m_norm = None if m is None else math.hypot(*m.tolist())
