@@ -591,6 +591,8 @@ class StreamingAttitudeFilter:
     ``use_gps_accel`` is off.
     """
 
+    _gps_accel_without_heading = False  # True: a subclass fuses accel_ref through an unknown heading
+
     def __init__(self, params, q0=None):
         self.params = params
         self._mag_ref_n = mag_ref_n(params)
@@ -720,7 +722,7 @@ class StreamingAttitudeFilter:
         if norm3(a) < MIN_ACCEL_NORM:
             c["freefall"] += 1
             a = None
-        if not self.params.use_gps_accel or not self._heading_known:
+        if not self.params.use_gps_accel or not (self._heading_known or self._gps_accel_without_heading):
             r = None  # an earth-frame acceleration needs the heading to be turned into body axes
         ev = self._step(g, a, m, dt, r)
         if ev:

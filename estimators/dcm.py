@@ -59,6 +59,9 @@ TAYLOR_MAX_DEV = 1e-4
 RENORM_MIN, RENORM_MAX = 0.5, 2.0
 """ArduPilot's sane range of the renormalisation factor ``1/|v|``; outside it the step is undone."""
 
+ACCEL_YAW = ("none", "ardupilot", "sin_roll")
+"""The uses of the GPS-referenced accelerometer error's earth-z part (``DcmParams.accel_yaw``)."""
+
 YAW_I_MAX_GAP_S = 2.0
 """No yaw integrator update after a magnetometer gap this long (ArduPilot)."""
 
@@ -95,11 +98,29 @@ class DcmParams:
     gps_delay_s: float = 0.0
     mag_norm_tol: float = math.inf  # relative |m| deviation refused by the gate (inf = no gate, ArduPilot)
     mag_dip_tol_rad: float = math.inf  # rad, dip deviation refused by the gate (inf = no gate)
+    # ArduPilot's _yaw_gain(): the heading gain times 0.2 (4.5 - |a_xy|) below 4 m/s^2 of
+    # horizontal earth-frame specific force, 0.1 above (0.9 in a hover)
+    yaw_gain_accel: bool = False
+    # the earth-z part of the GPS-referenced accelerometer error: 'none' always dropped, and no
+    # GPS acceleration while the heading is unknown (the common policy); 'ardupilot' as
+    # ArduPilot's drift_correction: times sin|roll| while a compass gives the heading, whole
+    # while none does (the GPS acceleration is then fused through the heading the filter has,
+    # and turns it); 'sin_roll': times sin|roll| always (ArduPilot with COMPASS_USE set, whether
+    # or not the compass gives anything)
+    accel_yaw: str = "none"
+    # s; > 0: without a GPS acceleration, the accelerometer correction is computed on the
+    # earth-frame specific force averaged over this long and held in between (ArduPilot: 0.2 s);
+    # 0: per sample
+    accel_average_s: float = 0.0
 
     @classmethod
     def ardupilot(cls, **overrides) -> "DcmParams":
-        """ArduPilot AP_AHRS_DCM's gyro drift limit (AP_InertialSensor: 0.5 deg/s per minute)."""
-        values = dict(gyro_drift_limit_rad_s2=math.radians(0.5 / 60.0), spin_rate_limit_rad_s=math.radians(20.0))
+        """ArduPilot AP_AHRS_DCM as Copter 3.3 to 4.x runs it: the gyro drift limit
+        (AP_InertialSensor: 0.5 deg/s per minute), SPIN_RATE_LIMIT 20 deg/s, ``_yaw_gain()``,
+        the earth-z accelerometer error's use, the 0.2 s accelerometer average without a GPS
+        (docs/attitude_filters.md, "ArduPilot's own DCM on real logs")."""
+        values = dict(gyro_drift_limit_rad_s2=math.radians(0.5 / 60.0), spin_rate_limit_rad_s=math.radians(20.0),
+                      yaw_gain_accel=True, accel_yaw="ardupilot", accel_average_s=0.2)
         values.update(overrides)
         return cls(**values)
 
@@ -113,6 +134,11 @@ class DcmParams:
         check_range("spin_rate_limit_rad_s", self.spin_rate_limit_rad_s, 0.0, 1000.0)
         check_range("yaw_p_decay_tau_s", self.yaw_p_decay_tau_s, 0.0, math.inf, lo_open=True)
         check_range("gps_timeout_s", self.gps_timeout_s, 0.0, 60.0, lo_open=True)
+        check_range("accel_average_s", self.accel_average_s, 0.0, 10.0)
+        if not isinstance(self.yaw_gain_accel, bool):
+            raise ValueError(f"yaw_gain_accel must be a bool, got {self.yaw_gain_accel!r}")
+        if self.accel_yaw not in ACCEL_YAW:
+            raise ValueError(f"accel_yaw must be one of {ACCEL_YAW}, got {self.accel_yaw!r}")
         check_gps_delay(self.gps_delay_s)
         if not isinstance(self.gps_accel_average, bool):
             raise ValueError(f"gps_accel_average must be a bool, got {self.gps_accel_average!r}")
@@ -168,12 +194,12 @@ def _renorm_scale(nn: float) -> float:
     return 1.0 / math.sqrt(nn)
 
 
-def _tilt_pi(r, m, e, gain, ki_dt, integrate, sums) -> tuple:
+def _tilt_pi(r, m, e, gain, ki_dt, integrate, sums, zk=0.0) -> tuple:
     """Roll/pitch correction from the measured (``m``) and expected (``e``) unit specific force,
-    earth frame: ``GA_b x GA_e`` with its earth-z part dropped (the compass alone owns the
-    heading), turned to body axes by ``R^T`` (``r``: R's first two rows); returns ``(omega_P,
-    integrator sums)``."""
-    r00, r01, r02, r10, r11, r12 = r
+    earth frame: ``GA_b x GA_e`` with its earth-z part times ``zk`` (0: dropped, the compass
+    alone owns the heading; ArduPilot's use: :func:`_accel_yaw_factor`), turned to body axes by
+    ``R^T`` (``r``: R's rows, 6 or 9 values); returns ``(omega_P, integrator sums)``."""
+    r00, r01, r02, r10, r11, r12 = r[:6]
     mx, my, mz = m
     ex, ey, ez = e
     cx = my * ez - mz * ey
@@ -181,16 +207,35 @@ def _tilt_pi(r, m, e, gain, ki_dt, integrate, sums) -> tuple:
     ebx = r00 * cx + r10 * cy
     eby = r01 * cx + r11 * cy
     ebz = r02 * cx + r12 * cy
+    if zk != 0.0:
+        cz = (mx * ey - my * ex) * zk
+        ebx += r[6] * cz
+        eby += r[7] * cz
+        ebz += r[8] * cz
     if integrate:
         sums = (sums[0] + ebx * ki_dt, sums[1] + eby * ki_dt, sums[2] + ebz * ki_dt)
     return (ebx * gain, eby * gain, ebz * gain), sums
 
 
-def dcm_step(p: DcmParams, s: DcmState, gyro, accel, mag, dt, accel_ref, ra_window=None) -> tuple:
+def _accel_yaw_factor(p: DcmParams, r20: float, r21: float, r22: float, heading_known: bool) -> float:
+    """The weight of the earth-z part of a GPS-referenced accelerometer error (ArduPilot's
+    drift_correction, ``accel_yaw``): 0 for 'none'; for 'ardupilot' whole without a compass
+    heading, ``sin|roll|`` with one (``roll = atan2(R21, R22)``); 'sin_roll' always that."""
+    if p.accel_yaw == "none":
+        return 0.0
+    if not heading_known and p.accel_yaw == "ardupilot":
+        return 1.0
+    h = math.hypot(r21, r22)
+    return abs(r21) / h if h > 0.0 else 0.0
+
+
+def dcm_step(p: DcmParams, s: DcmState, gyro, accel, mag, dt, accel_ref, ra_window=None,
+             heading_known: bool = True) -> tuple:
     """One DCM update; pure. ``accel`` / ``mag`` / ``accel_ref`` are 3-tuples or ``None`` (not to
     be fused), ``mag`` non-zero. ``ra_window``: ``((sum x, y, z), duration)`` of the earth-frame
     specific force to compare a (late) ``accel_ref`` with, instead of the sum since the last
-    one (``gps_delay_s``). Returns ``(new_state, events)``."""
+    one (``gps_delay_s``). ``heading_known``: the heading comes from a compass (only
+    ``accel_yaw`` 'ardupilot' reads it). Returns ``(new_state, events)``."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = s.R
     oix, oiy, oiz = s.omega_I
     # _omega = gyro + omega_I: the spin rate excludes the P terms (no positive feedback)
@@ -232,31 +277,46 @@ def dcm_step(p: DcmParams, s: DcmState, gyro, accel, mag, dt, accel_ref, ra_wind
     sx, sy, sz = s.omega_I_sum
     st = s.omega_I_sum_t
     ev = 0
+    yg = 1.0
+    if p.yaw_gain_accel:  # ArduPilot's _yaw_gain() on this sample's horizontal earth-frame specific force
+        axy = 0.0
+        if accel is not None:
+            ax, ay, az = accel
+            axy = math.hypot(r00 * ax + r01 * ay + r02 * az, r10 * ax + r11 * ay + r12 * az)
+        yg = 0.2 * (4.5 - axy) if axy <= 4.0 else 0.1
 
     # -- roll/pitch from the accelerometer: error = measured x expected gravity, earth frame
     opx = opy = opz = 0.0
     ras, rat, gps_age = s.ra_sum, s.ra_dt, s.gps_age + dt
-    if p.gps_accel_average and (accel_ref is not None or gps_age < p.gps_timeout_s):
-        # ArduPilot drift_correction with a GPS: _ra_sum += R a dt every sample; on a new GPS
-        # acceleration, error = normalised mean measured specific force x (a_gps - g), normalised
-        opx, opy, opz = s.omega_P  # held between GPS accelerations, as ArduPilot's _omega_P
+    gps_mode = p.gps_accel_average and (accel_ref is not None or gps_age < p.gps_timeout_s)
+    if gps_mode or p.accel_average_s > 0.0:
+        # ArduPilot drift_correction: _ra_sum += R a dt every sample; on a new GPS acceleration
+        # (or, without a GPS, every accel_average_s), error = normalised mean measured specific
+        # force x (a_gps - g) (or -g), normalised
+        opx, opy, opz = s.omega_P  # held between corrections, as ArduPilot's _omega_P
         if accel is not None:
             ax, ay, az = accel
             ras = (ras[0] + (r00 * ax + r01 * ay + r02 * az) * dt,
                    ras[1] + (r10 * ax + r11 * ay + r12 * az) * dt,
                    ras[2] + (r20 * ax + r21 * ay + r22 * az) * dt)
             rat += dt
-        if accel_ref is not None:
-            gps_age = 0.0
-            if ra_window is not None:
-                ras, rat = ra_window
-            ex, ey, ez = accel_ref[0], accel_ref[1], accel_ref[2] - GRAVITY
+        ref = accel_ref
+        if ref is None and not gps_mode and rat >= p.accel_average_s:
+            ref = _Z3  # no GPS: the expected specific force is -g
+        if ref is not None:
+            zk = 0.0
+            if accel_ref is not None:
+                gps_age = 0.0
+                if ra_window is not None:
+                    ras, rat = ra_window
+                zk = _accel_yaw_factor(p, r20, r21, r22, heading_known)
+            ex, ey, ez = ref[0], ref[1], ref[2] - GRAVITY
             en = norm3((ex, ey, ez))
             mn = norm3(ras)
             if rat > 0.0 and en >= MIN_ACCEL_NORM and mn >= MIN_ACCEL_NORM * rat:
                 (opx, opy, opz), (sx, sy, sz) = _tilt_pi(
-                    (r00, r01, r02, r10, r11, r12), (ras[0] / mn, ras[1] / mn, ras[2] / mn),
-                    (ex / en, ey / en, ez / en), pg * p.kp, p.ki * rat, integrate, (sx, sy, sz))
+                    (r00, r01, r02, r10, r11, r12, r20, r21, r22), (ras[0] / mn, ras[1] / mn, ras[2] / mn),
+                    (ex / en, ey / en, ez / en), pg * p.kp, p.ki * rat, integrate, (sx, sy, sz), zk)
                 if integrate:
                     st += rat
             else:
@@ -267,6 +327,7 @@ def dcm_step(p: DcmParams, s: DcmState, gyro, accel, mag, dt, accel_ref, ra_wind
     elif accel is not None:
         ras, rat = _Z3, 0.0
     if accel is not None:
+        zk = 0.0
         if accel_ref is not None:
             # expected specific force a_n - g_n from the GPS acceleration (ArduPilot GA_e)
             ex, ey, ez = accel_ref[0], accel_ref[1], accel_ref[2] - GRAVITY
@@ -276,6 +337,7 @@ def dcm_step(p: DcmParams, s: DcmState, gyro, accel, mag, dt, accel_ref, ra_wind
                 en = 0.0
             else:
                 ex, ey, ez = ex / en, ey / en, ez / en
+            zk = _accel_yaw_factor(p, r20, r21, r22, heading_known)
         else:
             ex, ey, ez, en = 0.0, 0.0, -1.0, 1.0
         if en > 0.0:
@@ -284,8 +346,9 @@ def dcm_step(p: DcmParams, s: DcmState, gyro, accel, mag, dt, accel_ref, ra_wind
             m = (r00 * fx + r01 * fy + r02 * fz,  # measured specific force, earth frame (GA_b)
                  r10 * fx + r11 * fy + r12 * fz,
                  r20 * fx + r21 * fy + r22 * fz)
-            (opx, opy, opz), (sx, sy, sz) = _tilt_pi((r00, r01, r02, r10, r11, r12), m, (ex, ey, ez),
-                                                     pg * p.kp, p.ki * dt, integrate, (sx, sy, sz))
+            rows = (r00, r01, r02, r10, r11, r12) if zk == 0.0 else (r00, r01, r02, r10, r11, r12, r20, r21, r22)
+            (opx, opy, opz), (sx, sy, sz) = _tilt_pi(rows, m, (ex, ey, ez), pg * p.kp, p.ki * dt, integrate,
+                                                     (sx, sy, sz), zk)
             if integrate:
                 st += dt
 
@@ -300,7 +363,7 @@ def dcm_step(p: DcmParams, s: DcmState, gyro, accel, mag, dt, accel_ref, ra_wind
             cd, sd = p.mag_earth_xy
             ye = (hx * sd - hy * cd) / hn  # sin of the heading error
             # earth-z rotation in body axes: R^T [0, 0, ye] (ArduPilot keeps only the body z part)
-            k = pg * p.kp_yaw * ye
+            k = pg * p.kp_yaw * yg * ye
             oyx, oyy, oyz = r20 * k, r21 * k, r22 * k
             if mag_dt < YAW_I_MAX_GAP_S and integrate:
                 k = p.ki_yaw * ye * mag_dt
@@ -346,6 +409,8 @@ class DcmFilter(StreamingAttitudeFilter):
         # gps_delay_s: the earth-frame specific force as a timed integral, for late GPS accelerations
         self._delayed = (DelayedIntegral.for_gps(p.gps_delay_s, p.gps_timeout_s)
                          if p.gps_delay_s > 0.0 and p.gps_accel_average else None)
+        # ArduPilot fuses the GPS acceleration through whatever heading it has (accel_yaw)
+        self._gps_accel_without_heading = p.accel_yaw != "none"
 
     def _set_attitude(self, q_nb) -> None:
         s = self._state
@@ -376,7 +441,8 @@ class DcmFilter(StreamingAttitudeFilter):
             window = d.take(ahead_s=dt)  # to this sample's time minus the delay
             if window[1] <= 0.0:
                 window = None  # nothing sampled yet (the first fix): dcm_step's own sum, this sample
-        self._state, ev = dcm_step(self.params, self._state, gyro, accel, mag, dt, accel_ref, window)
+        self._state, ev = dcm_step(self.params, self._state, gyro, accel, mag, dt, accel_ref, window,
+                                   self._heading_known)
         if d is not None:
             s = self._state
             if s.gps_age < self.params.gps_timeout_s:  # in GPS mode, as dcm_step's own sum
@@ -460,6 +526,10 @@ def batch_runs(params: DcmParams, gyro_b, accel_b, mag_b, dt, accel_ref_n=None, 
     streak = np.full(G.shape[0], np.nan)  # s in a norm-refused run (common.MAG_REREF_S)
     floor_ref, floor_age = ref_norm.copy(), np.zeros(nr)  # the near-zero policy (common.mag_floor)
     AR = AR if p.use_gps_accel else None
+    if p.yaw_gain_accel or p.accel_yaw != "none" or p.accel_average_s > 0.0:
+        raise ValueError("batch_runs: ArduPilot's yaw gain, earth-z accelerometer error and accelerometer "
+                         "average (yaw_gain_accel, accel_yaw, accel_average_s) run in the streaming "
+                         "filter and batch() only")
     if AR is not None and p.gps_accel_average:
         raise ValueError("batch_runs: the averaged GPS acceleration (gps_accel_average=True) runs in the "
                          "streaming filter and batch() only; pass DcmParams(gps_accel_average=False)")

@@ -11,8 +11,9 @@ protocol dependency).
   values keyed by ``time_boot_ms``;
 - :class:`SensorStream` (a real autopilot's tlog or ArduPilot DataFlash ``.bin``; ``quadsitl.ulog``
   builds the same from a PX4 ULog ``.ulg``): time-ordered :class:`LogEvent` s of kind ``imu``, ``mag``,
-  ``baro``, ``gps`` and ``reference`` (the autopilot's own attitude estimate, ZYX Euler angles
-  in rad).
+  ``baro``, ``gps``, ``reference`` (the autopilot's own attitude estimate, ZYX Euler angles
+  in rad) and ``reference2`` (ArduPilot's second estimate, AHR2 / AHRS2, the same way; which of
+  the two is its DCM: :func:`autopilot_dcm_kind`).
 
 Everything is in SI and in the body frame FRD (ArduPilot logs its IMU and compass after the
 board-orientation rotation, in FRD; PX4's ``sensor_combined`` / ``vehicle_magnetometer`` are in
@@ -42,7 +43,7 @@ from protocol.tlog import NotATlogError, TlogReader
 DATAFLASH_HEAD = b"\xa3\x95"
 GPS_EPOCH = datetime.datetime(1980, 1, 6)
 ANSWER_TYPES = ("ATTITUDE_QUATERNION", "ATTITUDE", "LOCAL_POSITION_NED")
-EVENT_KINDS = ("imu", "mag", "baro", "gps", "reference")
+EVENT_KINDS = ("imu", "mag", "baro", "gps", "reference", "reference2")
 
 
 class LogFormatError(ValueError):
@@ -185,8 +186,8 @@ def _read_hil(path: str, records) -> HilRecording:
 @dataclass(frozen=True)
 class LogEvent:
     """One sample of a real log.  ``kind`` in :data:`EVENT_KINDS`; ``sample`` is an
-    ImuSample / MagSample / BaroSample / GpsFix, or for ``reference`` a numpy array
-    ``[roll, pitch, yaw]`` (rad, ZYX, yaw true north) of the autopilot's own estimate."""
+    ImuSample / MagSample / BaroSample / GpsFix, or for ``reference`` / ``reference2`` a numpy
+    array ``[roll, pitch, yaw]`` (rad, ZYX, yaw true north) of the autopilot's own estimate."""
 
     t_s: float
     kind: str
@@ -215,9 +216,25 @@ class SensorStream:
         return [e for e in self.events if e.kind == kind]
 
 
-LOG_PARAMS = ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z", "AHRS_ORIENTATION")
+LOG_PARAMS = ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z", "AHRS_ORIENTATION",
+              "AHRS_EKF_USE", "AHRS_EKF_TYPE", "AHRS_RP_P", "AHRS_YAW_P", "AHRS_GPS_USE", "AHRS_GPS_GAIN",
+              "COMPASS_DEC", "COMPASS_AUTODEC", "COMPASS_USE")
 """ArduPilot parameters a real log's comparison needs: AHRS_TRIM_X/Y (rad) turn the board's
-attitude into the vehicle's that ATT / ATTITUDE report (docs/replay.md, "Real-log comparison")."""
+attitude into the vehicle's that ATT / ATTITUDE report (docs/replay.md, "Real-log comparison");
+AHRS_EKF_USE / AHRS_EKF_TYPE say which estimate ATT is; the AHRS_* gains and COMPASS_* settings
+are the ones its DCM ran with (docs/replay.md, "ArduPilot's own DCM")."""
+
+
+def autopilot_dcm_kind(params: dict, kinds) -> str | None:
+    """Which event kind holds ArduPilot's DCM attitude: ``reference`` (ATT / ATTITUDE) when the
+    log says the EKF was not used (AHRS_EKF_USE 0, or AHRS_EKF_TYPE 0), else ``reference2``
+    (AHR2 / AHRS2: ArduPilot's secondary estimate, its DCM while an EKF is primary; a SITL log,
+    AHRS_EKF_TYPE 10, is treated the same), ``None`` without either.  Checked on the real logs
+    (docs/replay.md): where ATT is the EKF it equals the EKF's own EKF1 / XKF1 to 0.3 deg and AHR2
+    does not; where AHRS_EKF_USE is 0, AHR2 equals EKF1 and ATT does not."""
+    if params.get("AHRS_EKF_USE") == 0.0 or params.get("AHRS_EKF_TYPE") == 0.0:
+        return "reference" if "reference" in kinds else None
+    return "reference2" if "reference2" in kinds else None
 
 
 def _param(params: dict, name, value) -> None:
@@ -307,6 +324,11 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
             t_s = msg.time_boot_ms * 1e-3
             offset_s = tlog_s - t_s
             events.append(LogEvent(t_s, "reference", _finite_vec(msg.roll, msg.pitch, msg.yaw)))
+        elif t == "AHRS2":
+            if offset_s is None:
+                continue  # no time field of its own, and no boot clock yet to place it on
+            t_s = tlog_s - offset_s
+            events.append(LogEvent(t_s, "reference2", _finite_vec(msg.roll, msg.pitch, msg.yaw)))
         elif t == "GPS_RAW_INT":
             if offset_s is None:
                 continue  # no boot clock yet to place it on
@@ -326,6 +348,8 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
     events.sort(key=lambda e: e.t_s)
     sources = {"imu": imu_name, "mag": imu_name, "baro": "SCALED_PRESSURE", "gps": "GPS_RAW_INT",
                "reference": "ATTITUDE", "system": sysid}
+    if counts.get("AHRS2"):
+        sources["reference2"] = "AHRS2"
     return SensorStream(path, "ardupilot-tlog", events, stats, sources, utc_date, vehicle, params)
 
 
@@ -333,7 +357,7 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
 
 _SKIPPED = re.compile(r"Skipped (\d+) bad bytes")
 _BAD = re.compile(r"bad header|bad msg|Failed to parse")
-DF_TYPES = ["IMU", "MAG", "BARO", "GPS", "ATT", "MSG", "PARM"]
+DF_TYPES = ["IMU", "MAG", "BARO", "GPS", "ATT", "AHR2", "MSG", "PARM"]
 
 
 def _df_time_s(m) -> float:
@@ -430,6 +454,8 @@ def _read_dataflash(path: str) -> SensorStream:
                 events.append(LogEvent(t_s, "gps", fix))
             elif t == "ATT":
                 events.append(LogEvent(t_s, "reference", np.radians(_finite_vec(m.Roll, m.Pitch, m.Yaw))))
+            elif t == "AHR2":
+                events.append(LogEvent(t_s, "reference2", np.radians(_finite_vec(m.Roll, m.Pitch, m.Yaw))))
             counts[t] = counts.get(t, 0) + 1
         stats.skipped_bytes = max(0, int(getattr(reader, "data_len", 0)) - int(getattr(reader, "offset", 0)))
     text = captured.getvalue()
@@ -441,6 +467,8 @@ def _read_dataflash(path: str) -> SensorStream:
         raise LogFormatError(f"{path}: a DataFlash log with no IMU sample")
     events.sort(key=lambda e: e.t_s)
     sources = {"imu": "IMU", "mag": "MAG", "baro": "BARO", "gps": "GPS", "reference": "ATT"}
+    if counts.get("AHR2"):
+        sources["reference2"] = "AHR2"
     return SensorStream(path, "dataflash", events, stats, sources, utc_date, vehicle, params)
 
 

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.logsource import HilRecording, LogFormatError, SensorStream, open_log  # noqa: F401 (re-export)
+from protocol.logsource import HilRecording, LogFormatError, SensorStream, autopilot_dcm_kind, open_log  # noqa: F401
 from quadsitl.ulog import open_recording
 from quadsitl.estimation import ATTITUDE_FILTERS, POSITION_FILTERS, PRIMARY_COMPONENT, THESIS_EPOCH
-from quadsitl.estimation import CoreConfig, EstimatorCore
+from quadsitl.estimation import CoreConfig, EstimatorCore, _yaw_rotate
 from quadsitl.frames import quat_conj, quat_from_euler, quat_mul, quat_to_euler, wrap_pi
 
 AXES = ("roll", "pitch", "yaw")
@@ -59,6 +59,9 @@ class ReplayResult:
     board_trim_deg: tuple | None = None  # ArduPilot's AHRS_TRIM_X/Y/Z applied to our attitudes before the comparison
     attitude_mean_deg: dict | None = None  # real logs: the mean of (ours - autopilot's) per filter and axis
     filter_counters: dict = field(default_factory=dict)  # each attitude filter's own counters at the end
+    # real ArduPilot logs holding its DCM's attitude: our DCM set up as that one, against it
+    # (reference, settings, attitude_rmse_deg, attitude_mean_deg, compared_samples, main_dcm_rmse_deg)
+    autopilot_dcm: dict | None = None
     series: dict | None = field(default=None, repr=False)
     """The time series behind the scores, for plots (not in :meth:`as_dict`): ``t_s`` (N,) s from
     the first IMU sample, ``reference_deg`` (N, 3) roll/pitch/yaw of the truth or the autopilot's
@@ -191,13 +194,21 @@ def _interp_reference(t_ref: np.ndarray, euler_ref: np.ndarray, t: np.ndarray) -
     return out
 
 
-def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None = None,
-                  progress=None, until_s: float | None = None) -> ReplayResult:
-    skip = DEFAULT_SKIP_REAL_S if skip_s is None else float(skip_s)
-    core = EstimatorCore(config)
-    names = config.attitude
+def _reference_series(stream: SensorStream, kind: str) -> tuple:
+    """``(t_s, euler)`` of the reference events of ``kind``, time-ordered."""
+    evs = [e for e in stream.events if e.kind == kind]
+    t = np.asarray([e.t_s for e in evs], dtype=float)
+    e = np.asarray([e.sample for e in evs], dtype=float).reshape(-1, 3)
+    order = np.argsort(t, kind="stable")
+    return t[order], e[order]
+
+
+def _run_stream(stream: SensorStream, core: EstimatorCore, progress=None, on_frame=None, use_mag=True) -> tuple:
+    """Feed the stream to ``core`` at the IMU rate (each mag / baro / GPS sample in the call of
+    the next IMU sample; no magnetometer unless ``use_mag``); ``on_frame(core, t_s)`` after
+    every IMU sample.  Returns ``(t_imu, {filter: [q_nb]})``."""
+    names = core.config.attitude
     t_imu, est = [], {name: [] for name in names}
-    t_ref, ref = [], []
     mag = baro = gps = None
     n_ev = len(stream.events)
     for i, ev in enumerate(stream.events):
@@ -205,48 +216,136 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         if kind == "imu":
             out = core.process(ev.sample, mag, baro, gps)
             mag = baro = gps = None
+            if on_frame is not None:
+                on_frame(core, ev.t_s)
             t_imu.append(ev.t_s)
             for name in names:
                 est[name].append(out.attitude[name])
-        elif kind == "mag":
+        elif kind == "mag" and use_mag:
             mag = ev.sample
         elif kind == "baro":
             baro = ev.sample
         elif kind == "gps":
             gps = ev.sample
-        elif kind == "reference":
-            t_ref.append(ev.t_s)
-            ref.append(ev.sample)
         if progress is not None and i % 20000 == 0:
             progress(i, n_ev)
-    t = np.asarray(t_imu, dtype=float)
-    t_ref_a = np.asarray(t_ref, dtype=float)
-    ref_a = np.asarray(ref, dtype=float).reshape(-1, 3)
-    order = np.argsort(t_ref_a, kind="stable")
-    ref_at = _interp_reference(t_ref_a[order], ref_a[order], t)
-    rel = t - (t[0] if t.size else 0.0)
-    keep = np.isfinite(ref_at[:, 0]) & (rel >= skip)
-    if until_s is not None:
-        keep &= rel <= until_s
+    return np.asarray(t_imu, dtype=float), est
+
+
+def _board_trim(stream: SensorStream) -> tuple | None:
     # ArduPilot reports the vehicle's attitude, the board's turned by AHRS_TRIM_X/Y (the board's
     # mounting error): R_vehicle = R_board R_trim^T, R_trim = from_euler(trim_x, trim_y, trim_z)
     # (AP_AHRS's autopilot-body-to-vehicle-body rotation; before ~4.1 its z was 0, and every log
     # here has AHRS_TRIM_Z = 0). Our filters estimate the board's attitude.
-    trim = None
     if any(k in stream.params for k in ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z")):
-        trim = tuple(stream.params.get(k, 0.0) for k in ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z"))
-    q_trim_conj = quat_conj(quat_from_euler(*trim)) if trim is not None else None
-    rmse, mean, est_deg = {}, {}, {}
+        return tuple(stream.params.get(k, 0.0) for k in ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z"))
+    return None
+
+
+def _vehicle_euler(q_list, trim) -> np.ndarray:
+    """ZYX Euler angles (rad) of the board attitudes ``q_list`` turned by the board trim."""
+    q = np.asarray(q_list, dtype=float).reshape(-1, 4)
+    if not q.shape[0]:
+        return np.zeros((0, 3))
+    if trim is not None:
+        q = quat_mul(q, np.broadcast_to(quat_conj(quat_from_euler(*trim)), q.shape))
+    return quat_to_euler(q)
+
+
+def _scores(e: np.ndarray, ref_at: np.ndarray, keep: np.ndarray) -> tuple:
+    """``(rmse_deg, mean_deg)`` per axis of ``e - ref_at`` (wrapped) over ``keep``."""
+    d = wrap_pi(e[keep] - ref_at[keep])
+    rmse = {ax: math.degrees(_rms(d[:, j])) for j, ax in enumerate(AXES)}
+    mean = {ax: math.degrees(float(np.mean(d[:, j]))) if d.shape[0] else math.nan for j, ax in enumerate(AXES)}
+    return rmse, mean
+
+
+def autopilot_dcm_config(stream: SensorStream, base: CoreConfig) -> tuple:
+    """``(CoreConfig, settings)``: our DCM set up as the log's ArduPilot ran its own
+    (:meth:`estimators.dcm.DcmParams.ardupilot` with the log's AHRS_RP_P / AHRS_YAW_P, the GPS
+    acceleration when AHRS_GPS_USE, COMPASS_DEC when COMPASS_AUTODEC is 0, the logged field as
+    it is: ArduPilot's DCM uses its calibrated compass; no gyro calibration at rest: the log's
+    gyro has ArduPilot's boot-time offsets removed, and an at-rest window that is not quite at
+    rest costs a drift-limited DCM ``b / kp`` of tilt for minutes: 4-6 deg on the erle log);
+    ``settings`` says what was taken from the log."""
+    from estimators.dcm import DcmParams
+
+    prm = stream.params
+    # ArduPilot clamps the gains to AP_AHRS_RP_P_MIN / AP_AHRS_YAW_P_MIN (0.05)
+    kp = max(0.05, prm.get("AHRS_RP_P", 0.2))
+    kp_yaw = max(0.05, prm.get("AHRS_YAW_P", 0.2))
+    gps = prm.get("AHRS_GPS_USE", 1.0) != 0.0
+    decl = base.declination_deg
+    if prm.get("COMPASS_AUTODEC", 1.0) == 0.0 and "COMPASS_DEC" in prm:
+        decl = math.degrees(prm["COMPASS_DEC"])
+    # ArduPilot's use_compass() is COMPASS_USE, not whether the compass gives anything: with it
+    # set, the accelerometer error's earth-z part is weighted by sin|roll| even when the field
+    # reads zero (erle_pxf_Loiter_RTL); without it the compass is not fused and that part is whole
+    compass = prm.get("COMPASS_USE", 1.0) != 0.0
+    dcm_p = DcmParams.ardupilot(kp=kp, kp_yaw=kp_yaw, accel_yaw="sin_roll" if compass else "ardupilot")
+    cfg = dataclasses.replace(base, attitude=("dcm",), params={"dcm": dcm_p},
+                              gps_accel=gps, mag_calibration="none", mag_offsets_t=None, mag_soft_iron_m=None,
+                              rest_calibration_s=0.0, declination_deg=decl)
+    return cfg, {"kp": kp, "kp_yaw": kp_yaw, "gps_accel": gps, "compass": compass, "accel_yaw": dcm_p.accel_yaw,
+                 "declination": "COMPASS_DEC" if decl is not base.declination_deg else "as the main run"}
+
+
+def _autopilot_dcm(stream: SensorStream, base: CoreConfig, t: np.ndarray, keep: np.ndarray, trim,
+                   main_dcm_e: np.ndarray | None) -> dict | None:
+    """Our DCM, configured as the log's ArduPilot DCM, against that DCM's logged attitude, each
+    (re)start seeded with the autopilot's heading (a compass-less DCM keeps the heading it starts
+    with, so only then do the two run from the same place; roll and pitch are the filter's own)."""
+    kind = autopilot_dcm_kind(stream.params, {e.kind for e in stream.events})
+    if kind is None or not t.size:
+        return None
+    t_ref, e_ref = _reference_series(stream, kind)
+    cfg, settings = autopilot_dcm_config(stream, base)
+    core = EstimatorCore(cfg)
+    ref_at = _interp_reference(t_ref, e_ref, t)
+
+    seeded = [None]
+
+    def seed(c, t_s) -> None:
+        # every new filter (the core's start, a restart after a gap, the rebuild on the local
+        # field at the first fix), once it has aligned its tilt: turned to the autopilot's heading
+        f = c.filters["dcm"]
+        if f is seeded[0] or not f.aligned:
+            return
+        yaw = _interp_reference(t_ref, e_ref, np.array([t_s]))[0, 2]
+        if math.isfinite(yaw):
+            f.turn_heading(float(wrap_pi(yaw - quat_to_euler(_yaw_rotate(c.declination_rad, f.q_nb))[2])))
+            seeded[0] = f
+
+    t2, est = _run_stream(stream, core, on_frame=seed, use_mag=settings["compass"])
+    e = _vehicle_euler(est["dcm"], trim)
+    ok = keep & np.isfinite(ref_at[:, 0])
+    rmse, mean = _scores(e, ref_at, ok)
+    out = {"reference": stream.sources.get(kind, kind), "settings": settings, "attitude_rmse_deg": rmse,
+           "attitude_mean_deg": mean, "compared_samples": int(np.sum(ok))}
+    if main_dcm_e is not None:
+        out["main_dcm_rmse_deg"] = _scores(main_dcm_e, ref_at, ok)[0]
+    return out
+
+
+def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None = None,
+                  progress=None, until_s: float | None = None, autopilot_dcm: bool = True) -> ReplayResult:
+    skip = DEFAULT_SKIP_REAL_S if skip_s is None else float(skip_s)
+    core = EstimatorCore(config)
+    names = config.attitude
+    t, est = _run_stream(stream, core, progress)
+    ref_at = _interp_reference(*_reference_series(stream, "reference"), t)
+    rel = t - (t[0] if t.size else 0.0)
+    keep = np.isfinite(ref_at[:, 0]) & (rel >= skip)
+    if until_s is not None:
+        keep &= rel <= until_s
+    trim = _board_trim(stream)
+    rmse, mean, est_deg, est_e = {}, {}, {}, {}
     for name in names:
-        q = np.asarray(est[name]).reshape(-1, 4)
-        if q_trim_conj is not None and t.size:
-            q = quat_mul(q, np.broadcast_to(q_trim_conj, q.shape))
-        e = quat_to_euler(q) if t.size else np.zeros((0, 3))
+        e = _vehicle_euler(est[name], trim)
+        est_e[name] = e
         est_deg[name] = np.degrees(e)
-        d = wrap_pi(e[keep] - ref_at[keep])
-        rmse[name] = {ax: math.degrees(_rms(d[:, j])) for j, ax in enumerate(AXES)}
-        mean[name] = {ax: math.degrees(float(np.mean(d[:, j]))) if d.shape[0] else math.nan
-                      for j, ax in enumerate(AXES)}
+        rmse[name], mean[name] = _scores(e, ref_at, keep)
+    ap_dcm = _autopilot_dcm(stream, config, t, keep, trim, est_e.get("dcm")) if autopilot_dcm else None
     notes = []
     kinds = {e.kind for e in stream.events}
     if "mag" not in kinds:
@@ -282,17 +381,21 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         sources={k: v for k, v in stream.sources.items()},
         vehicle=stream.vehicle, notes=notes,
         board_trim_deg=None if trim is None else tuple(math.degrees(v) for v in trim), attitude_mean_deg=mean,
+        autopilot_dcm=ap_dcm,
         series={"t_s": rel, "reference_deg": np.degrees(ref_at), "estimate_deg": est_deg, "scored": keep},
     )
 
 
 def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = None, fmt: str = "auto",
-           igrf_from_log: bool = True, progress=None, until_s: float | None = None) -> ReplayResult:
+           igrf_from_log: bool = True, progress=None, until_s: float | None = None,
+           autopilot_dcm: bool = True) -> ReplayResult:
     """Replay the recording at ``path`` (see the module docstring).  ``skip_s``: seconds at the
     start left out of the scores (None: 0 for our tlogs, :data:`DEFAULT_SKIP_REAL_S` for real
     logs); ``until_s``: real logs only, score up to this many seconds after the first IMU sample
     (e.g. to leave out a crash at the end).  ``igrf_from_log``: when the config keeps the default IGRF epoch and the log carries
-    a GPS date, evaluate the IGRF at the log's date.  Raises
+    a GPS date, evaluate the IGRF at the log's date.  ``autopilot_dcm``: where an ArduPilot log
+    holds its DCM's attitude, also score our DCM set up as that one against it
+    (:attr:`ReplayResult.autopilot_dcm`).  Raises
     :class:`protocol.logsource.LogFormatError` for a missing file or a file of the wrong kind."""
     cfg = core_config if core_config is not None else CoreConfig()
     rec = open_recording(path, fmt)
@@ -300,4 +403,4 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
         return replay_hil(rec, cfg, 0.0 if skip_s is None else float(skip_s), progress)
     if igrf_from_log and rec.utc_date is not None and cfg.igrf_date == THESIS_EPOCH:
         cfg = dataclasses.replace(cfg, igrf_date=rec.utc_date)
-    return replay_stream(rec, cfg, skip_s, progress, until_s)
+    return replay_stream(rec, cfg, skip_s, progress, until_s, autopilot_dcm)

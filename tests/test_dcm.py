@@ -98,7 +98,9 @@ def test_integrator_does_not_accumulate_above_the_spin_rate_limit(rate_deg_s, in
     # GIVEN ArduPilot's spin-rate limit (20 deg/s), a vehicle turning steadily at 10 or 30 deg/s
     # and a 5 deg tilt error plus a 10 deg heading error (so both the accelerometer and the
     # compass feed the integrator while it is allowed to run), 6 s: longer than the 5 s period.
-    p = dcm.DcmParams.ardupilot()
+    # The accelerometer correction per sample (accel_average_s 0: the integrator's clock moves
+    # by dt, not by ArduPilot's 0.2 s averages, tested below)
+    p = dcm.DcmParams.ardupilot(accel_average_s=0.0)
     t, q, imu = _yaw_spin(rate_deg_s)
     f = dcm.DcmFilter(p, q0=rotated(q[0], np.radians([5.0, 0.0, 10.0])))
     sum_t = []

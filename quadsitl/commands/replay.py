@@ -58,14 +58,19 @@ def _fmt(x: float) -> str:
               help="Write replay_attitude.png (the filters and the reference over time) and replay_error.png "
                    "(each filter minus the reference) into this directory (needs matplotlib: "
                    "pip install 'quadsitl[plot]').  [default: no figures]")
+@click.option("--autopilot-dcm/--no-autopilot-dcm", default=True, show_default=True,
+              help="ArduPilot logs holding its DCM's attitude (ATT when the EKF was off, else AHR2 / AHRS2): "
+                   "also run our DCM set up as that one (the log's AHRS_RP_P / AHRS_YAW_P, AHRS_GPS_USE, "
+                   "COMPASS_USE; heading seeded from it) and score it against it.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, params_files, tuning, gps_accel,
-            gyro_cal_s, compass_offsets, gps_delay_s, mag_noise_ut, out_dir, as_json, quiet):
+            gyro_cal_s, compass_offsets, gps_delay_s, mag_noise_ut, out_dir, autopilot_dcm, as_json, quiet):
     """Replay FILE (our own .tlog, an ArduPilot .tlog, a DataFlash .bin or a PX4 ULog .ulg) through the estimators.
 
     Our tlogs: RMSE against the recorded truth and a float32 bit-for-bit check against the
-    recorded live answers.  Real logs: RMS difference from the autopilot's own attitude.
+    recorded live answers.  Real logs: RMS difference from the autopilot's own attitude, and
+    (ArduPilot) our DCM set up as the autopilot's against the autopilot's own DCM.
     """
     from protocol.logsource import LogFormatError
     from quadsitl.estimation import CoreConfig
@@ -102,7 +107,8 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
 
     wall0 = time.monotonic()
     try:
-        res = replay(file, cfg, skip_s=skip_s, fmt=fmt, progress=progress, until_s=until_s)
+        res = replay(file, cfg, skip_s=skip_s, fmt=fmt, progress=progress, until_s=until_s,
+                     autopilot_dcm=autopilot_dcm)
     except LogFormatError as exc:
         click.echo(f"quadsitl replay: {exc}", err=True)
         sys.exit(2)
@@ -147,6 +153,14 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
             m = mean[name]
             line += f"   {_fmt(m['roll'])} {_fmt(m['pitch'])} {_fmt(m['yaw'])}"
         click.echo(line)
+    ap = res.autopilot_dcm
+    if ap is not None and ap["compared_samples"]:
+        v, m, st = ap["attitude_rmse_deg"], ap["attitude_mean_deg"], ap["settings"]
+        click.echo(f"  our DCM set up as the autopilot's (kp {st['kp']:g}, kp_yaw {st['kp_yaw']:g}, GPS acceleration "
+                   f"{'on' if st['gps_accel'] else 'off'}, heading seeded from it) vs the autopilot's own DCM "
+                   f"({ap['reference']}), deg:")
+        click.echo(f"    {'dcm-ap':10s} {_fmt(v['roll'])} {_fmt(v['pitch'])} {_fmt(v['yaw'])}"
+                   f"   {_fmt(m['roll'])} {_fmt(m['pitch'])} {_fmt(m['yaw'])}")
     if res.position_rmse_m is not None:
         p = res.position_rmse_m
         click.echo(f"  position RMSE vs truth, m ({position}): north {_fmt(p['north'])} east {_fmt(p['east'])} "
