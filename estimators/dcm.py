@@ -63,6 +63,17 @@ ACCEL_YAW = ("none", "ardupilot", "sin_roll")
 """The uses of the GPS-referenced accelerometer error's earth-z part (``DcmParams.accel_yaw``)."""
 
 YAW_I_MAX_GAP_S = 2.0
+
+ARDUPILOT_YAW_P_DECAY = 0.97
+"""ArduPilot's factor on the held heading correction at every DCM update without a new heading."""
+
+
+def ardupilot_yaw_p_decay_tau_s(loop_hz: float) -> float:
+    """The time constant of ArduPilot's held-heading-correction decay (``_omega_yaw_P *= 0.97``
+    per update) for a DCM run at ``loop_hz`` (its main loop: 400 Hz on a Copter, 50 Hz on a
+    Plane; SCHED_LOOP_RATE where logged): 82 ms at 400 Hz."""
+    check_range("loop_hz", loop_hz, 0.0, 100000.0, lo_open=True)
+    return -1.0 / (loop_hz * math.log(ARDUPILOT_YAW_P_DECAY))
 """No yaw integrator update after a magnetometer gap this long (ArduPilot)."""
 
 
@@ -117,10 +128,12 @@ class DcmParams:
     def ardupilot(cls, **overrides) -> "DcmParams":
         """ArduPilot AP_AHRS_DCM as Copter 3.3 to 4.x runs it: the gyro drift limit
         (AP_InertialSensor: 0.5 deg/s per minute), SPIN_RATE_LIMIT 20 deg/s, ``_yaw_gain()``,
-        the earth-z accelerometer error's use, the 0.2 s accelerometer average without a GPS
+        the earth-z accelerometer error's use, the 0.2 s accelerometer average without a GPS,
+        the held heading correction's decay at a Copter's 400 Hz
         (docs/attitude_filters.md, "ArduPilot's own DCM on real logs")."""
         values = dict(gyro_drift_limit_rad_s2=math.radians(0.5 / 60.0), spin_rate_limit_rad_s=math.radians(20.0),
-                      yaw_gain_accel=True, accel_yaw="ardupilot", accel_average_s=0.2)
+                      yaw_gain_accel=True, accel_yaw="ardupilot", accel_average_s=0.2,
+                      yaw_p_decay_tau_s=ardupilot_yaw_p_decay_tau_s(400.0))
         values.update(overrides)
         return cls(**values)
 

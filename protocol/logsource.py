@@ -201,7 +201,8 @@ class SensorStream:
     or 'ulog', ``sources`` which message fed each event kind, ``utc_date`` the UTC date of
     the first GPS fix that carries one (None if the log has none), ``vehicle`` the firmware
     string if the log holds one, ``params`` the autopilot parameters named in ``LOG_PARAMS`` that
-    the log records (PARM / PARAM_VALUE; the last value wins)."""
+    the log records (PARM / PARAM_VALUE; the last value wins), ``home_s`` the boot time at which the
+autopilot set its home (None if the log does not say)."""
 
     path: str
     kind: str
@@ -211,6 +212,9 @@ class SensorStream:
     utc_date: datetime.datetime | None = None
     vehicle: str = ""
     params: dict = field(default_factory=dict)  # the autopilot parameters of LOG_PARAMS the log holds (last value)
+    # s, boot clock: when the autopilot set its home (DataFlash EV SET_HOME, a tlog's first
+    # HOME_POSITION); ArduPilot's automatic declination is set at that moment (docs/replay.md)
+    home_s: float | None = None
 
     def of_kind(self, kind: str) -> list:
         return [e for e in self.events if e.kind == kind]
@@ -218,11 +222,15 @@ class SensorStream:
 
 LOG_PARAMS = ("AHRS_TRIM_X", "AHRS_TRIM_Y", "AHRS_TRIM_Z", "AHRS_ORIENTATION",
               "AHRS_EKF_USE", "AHRS_EKF_TYPE", "AHRS_RP_P", "AHRS_YAW_P", "AHRS_GPS_USE", "AHRS_GPS_GAIN",
-              "COMPASS_DEC", "COMPASS_AUTODEC", "COMPASS_USE")
+              "COMPASS_DEC", "COMPASS_AUTODEC", "COMPASS_USE", "SCHED_LOOP_RATE")
 """ArduPilot parameters a real log's comparison needs: AHRS_TRIM_X/Y (rad) turn the board's
 attitude into the vehicle's that ATT / ATTITUDE report (docs/replay.md, "Real-log comparison");
 AHRS_EKF_USE / AHRS_EKF_TYPE say which estimate ATT is; the AHRS_* gains and COMPASS_* settings
-are the ones its DCM ran with (docs/replay.md, "ArduPilot's own DCM")."""
+are the ones its DCM ran with, SCHED_LOOP_RATE the rate it ran at (docs/replay.md, "ArduPilot's
+own DCM")."""
+
+DF_EV_SET_HOME = 25
+"""ArduPilot's DataFlash event id (EV ``Id``) for "home set", the same from Copter 3.3 to 4.x."""
 
 
 def autopilot_dcm_kind(params: dict, kinds) -> str | None:
@@ -293,6 +301,7 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
     counts = stats.counts
     utc_date = None
     params: dict = {}
+    home_s = None
     for ts_us, msg in reader:
         if msg.get_srcSystem() != sysid or msg.get_srcComponent() != 1:
             continue
@@ -300,6 +309,12 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
         tlog_s = ts_us * 1e-6
         if t == "PARAM_VALUE":
             _param(params, msg.param_id, msg.param_value)
+            continue
+        if t == "HOME_POSITION":
+            # ArduPilot sends it once home is set (and again on request): the first one, placed
+            # by the tlog clock, bounds the moment from above
+            if home_s is None and offset_s is not None:
+                home_s = tlog_s - offset_s
             continue
         if t == imu_name:
             if t == "RAW_IMU":
@@ -350,14 +365,14 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
                "reference": "ATTITUDE", "system": sysid}
     if counts.get("AHRS2"):
         sources["reference2"] = "AHRS2"
-    return SensorStream(path, "ardupilot-tlog", events, stats, sources, utc_date, vehicle, params)
+    return SensorStream(path, "ardupilot-tlog", events, stats, sources, utc_date, vehicle, params, home_s)
 
 
 # --- DataFlash
 
 _SKIPPED = re.compile(r"Skipped (\d+) bad bytes")
 _BAD = re.compile(r"bad header|bad msg|Failed to parse")
-DF_TYPES = ["IMU", "MAG", "BARO", "GPS", "ATT", "AHR2", "MSG", "PARM"]
+DF_TYPES = ["IMU", "MAG", "BARO", "GPS", "ATT", "AHR2", "MSG", "PARM", "EV"]
 
 
 def _df_time_s(m) -> float:
@@ -395,6 +410,8 @@ def _read_dataflash(path: str) -> SensorStream:
     utc_date = None
     vehicle = ""
     params: dict = {}
+    home_s = None
+    t_last = None  # s, boot time of the latest timed message (3.x EV records carry no time of their own)
     captured = io.StringIO()
     with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
         try:
@@ -423,7 +440,13 @@ def _read_dataflash(path: str) -> SensorStream:
             if t == "PARM":
                 _param(params, m.Name, m.Value)
                 continue
+            if t == "EV":
+                if home_s is None and m.Id == DF_EV_SET_HOME:
+                    home_s = _df_time_s(m) if ("TimeUS" in names or "TimeMS" in names) else t_last
+                continue
             t_s = _df_time_s(m)
+            if t != "GPS" or "T" in names:  # 3.x GPS without T is stamped with GPS time, not boot time
+                t_last = t_s
             if t == "IMU":
                 events.append(LogEvent(t_s, "imu", ImuSample(
                     t_s=t_s, gyro_b=_finite_vec(m.GyrX, m.GyrY, m.GyrZ), accel_b=_finite_vec(m.AccX, m.AccY, m.AccZ),
@@ -469,7 +492,7 @@ def _read_dataflash(path: str) -> SensorStream:
     sources = {"imu": "IMU", "mag": "MAG", "baro": "BARO", "gps": "GPS", "reference": "ATT"}
     if counts.get("AHR2"):
         sources["reference2"] = "AHR2"
-    return SensorStream(path, "dataflash", events, stats, sources, utc_date, vehicle, params)
+    return SensorStream(path, "dataflash", events, stats, sources, utc_date, vehicle, params, home_s)
 
 
 # ------------------------------------------------------------------------------ entry point

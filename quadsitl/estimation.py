@@ -40,7 +40,7 @@ from estimators.position_ardupilot import Params as ApParams
 from estimators.position_ardupilot import PositionArduPilot
 from estimators.position_kalman import Params as KfParams
 from estimators.position_kalman import PositionKalman
-from quadsitl.frames import GRAVITY
+from quadsitl.frames import GRAVITY, wrap_pi
 from quadsitl.samples import BaroSample, GpsFix, ImuSample, MagSample
 
 ATTITUDE_FILTERS = {
@@ -318,6 +318,24 @@ class EstimatorCore:
         self.counters["resets"] += 1
         self.last_fix: GpsFix | None = None
         self._others_pending = None
+
+    def set_declination(self, declination_rad: float, source: str) -> None:
+        """Change the declination in force to ``declination_rad`` (``source`` names where it came
+        from) without a jump of the output: every filter's heading is turned by the change the
+        other way, so the true-north attitudes stay where they were and the compass then turns
+        each filter onto the new reference at its own heading gain. This is what ArduPilot's
+        DCM does when its automatic declination is set (its attitude is in the true frame, and
+        only the earth-field reference changes). Between frames only: a frame's other filters
+        still pending are run first."""
+        if not math.isfinite(declination_rad):
+            raise ValueError(f"declination_rad must be finite, got {declination_rad!r}")
+        if self._others_pending is not None:
+            self.process_others()
+        delta = float(wrap_pi(declination_rad - self.declination_rad))
+        for f in self.filters.values():
+            f.turn_heading(-delta)
+        self.declination_rad = float(declination_rad)
+        self.declination_source = source
 
     # ------------------------------------------------------------------------------ frames
 

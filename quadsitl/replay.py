@@ -260,34 +260,83 @@ def _scores(e: np.ndarray, ref_at: np.ndarray, keep: np.ndarray) -> tuple:
     return rmse, mean
 
 
+ARDUPILOT_LOOP_HZ = {"Plane": 50.0}
+"""ArduPilot's main-loop rate by vehicle where SCHED_LOOP_RATE is not logged (400 Hz otherwise:
+Copter, Sub, Rover on a Pixhawk-class board); its DCM updates once a loop."""
+
+
+LATE_LOG_S = 60.0
+"""s after boot: a log that begins this late finds ArduPilot's DCM integrator holding the gyro
+drift it has learnt (its PI loop's slowest time constant is 16 s at kp 0.2, ki 0.0087, and its
+drift limit lets it learn 0.5 deg/s a minute), which our run would start without; a 2 s gyro mean
+at rest then stands in for it (the rest window closes if the vehicle moves)."""
+LATE_LOG_REST_S = 2.0
+
+
+def _autopilot_loop_hz(stream: SensorStream) -> float:
+    rate = stream.params.get("SCHED_LOOP_RATE", 0.0)
+    if rate > 0.0:
+        return float(rate)
+    return next((hz for name, hz in ARDUPILOT_LOOP_HZ.items() if name in stream.vehicle), 400.0)
+
+
+def _autodec(stream: SensorStream, igrf_date) -> tuple | None:
+    """``(t_s, declination_rad)``: when and to what ArduPilot's automatic declination was set,
+    from the log: at the moment it set its home (Copter, Sub and Rover set the declination when
+    the AHRS first has a position, as they do home), to the IGRF declination at the 3D fix
+    closest before it (ArduPilot's own table agrees with the IGRF to a few tenths of a degree);
+    None without COMPASS_AUTODEC, a home time or a fix."""
+    if stream.params.get("COMPASS_AUTODEC", 1.0) == 0.0 or stream.home_s is None:
+        return None
+    from quadsitl.estimation import igrf_field
+
+    fixes = [e.sample for e in stream.events if e.kind == "gps" and e.sample.fix_type >= 3]
+    if not fixes:
+        return None
+    before = [f for f in fixes if f.t_s <= stream.home_s]
+    fix = before[-1] if before else fixes[0]
+    return float(stream.home_s), igrf_field(fix.lat_deg, fix.lon_deg, fix.alt_m, igrf_date)[2]
+
+
 def autopilot_dcm_config(stream: SensorStream, base: CoreConfig) -> tuple:
     """``(CoreConfig, settings)``: our DCM set up as the log's ArduPilot ran its own
-    (:meth:`estimators.dcm.DcmParams.ardupilot` with the log's AHRS_RP_P / AHRS_YAW_P, the GPS
-    acceleration when AHRS_GPS_USE, COMPASS_DEC when COMPASS_AUTODEC is 0, the logged field as
-    it is: ArduPilot's DCM uses its calibrated compass; no gyro calibration at rest: the log's
-    gyro has ArduPilot's boot-time offsets removed, and an at-rest window that is not quite at
-    rest costs a drift-limited DCM ``b / kp`` of tilt for minutes: 4-6 deg on the erle log);
-    ``settings`` says what was taken from the log."""
-    from estimators.dcm import DcmParams
+    (:meth:`estimators.dcm.DcmParams.ardupilot` with the log's AHRS_RP_P / AHRS_YAW_P, the held
+    heading correction's decay at the vehicle's loop rate, the GPS acceleration when
+    AHRS_GPS_USE; the declination ArduPilot had: COMPASS_DEC as logged at the start, and with
+    COMPASS_AUTODEC the IGRF declination from the moment it set its home, ``settings['autodec']``
+    = ``(t_s, deg)``; the logged field as it is: ArduPilot's DCM uses its calibrated compass; no
+    gyro calibration at rest: the log's gyro has ArduPilot's boot-time offsets removed, and an
+    at-rest window that is not quite at rest costs a drift-limited DCM ``b / kp`` of tilt for
+    minutes: 4-6 deg on the erle log) unless the log begins :data:`LATE_LOG_S` or more after
+    boot; ``settings`` says what was taken from the log."""
+    from estimators.dcm import DcmParams, ardupilot_yaw_p_decay_tau_s
 
     prm = stream.params
     # ArduPilot clamps the gains to AP_AHRS_RP_P_MIN / AP_AHRS_YAW_P_MIN (0.05)
     kp = max(0.05, prm.get("AHRS_RP_P", 0.2))
     kp_yaw = max(0.05, prm.get("AHRS_YAW_P", 0.2))
     gps = prm.get("AHRS_GPS_USE", 1.0) != 0.0
-    decl = base.declination_deg
-    if prm.get("COMPASS_AUTODEC", 1.0) == 0.0 and "COMPASS_DEC" in prm:
-        decl = math.degrees(prm["COMPASS_DEC"])
+    loop_hz = _autopilot_loop_hz(stream)
+    # ArduPilot's DCM turns to COMPASS_DEC, the value in force when the log began (its automatic
+    # declination is set in memory, not saved, when the AHRS first has a position: _autodec)
+    decl = math.degrees(prm["COMPASS_DEC"]) if "COMPASS_DEC" in prm else base.declination_deg
+    autodec = _autodec(stream, base.igrf_date) if "COMPASS_DEC" in prm else None
     # ArduPilot's use_compass() is COMPASS_USE, not whether the compass gives anything: with it
     # set, the accelerometer error's earth-z part is weighted by sin|roll| even when the field
     # reads zero (erle_pxf_Loiter_RTL); without it the compass is not fused and that part is whole
     compass = prm.get("COMPASS_USE", 1.0) != 0.0
-    dcm_p = DcmParams.ardupilot(kp=kp, kp_yaw=kp_yaw, accel_yaw="sin_roll" if compass else "ardupilot")
+    imu_t = next((e.t_s for e in stream.events if e.kind == "imu"), 0.0)  # boot clock
+    rest_s = LATE_LOG_REST_S if imu_t >= LATE_LOG_S else 0.0
+    dcm_p = DcmParams.ardupilot(kp=kp, kp_yaw=kp_yaw, accel_yaw="sin_roll" if compass else "ardupilot",
+                                yaw_p_decay_tau_s=ardupilot_yaw_p_decay_tau_s(loop_hz))
     cfg = dataclasses.replace(base, attitude=("dcm",), params={"dcm": dcm_p},
                               gps_accel=gps, mag_calibration="none", mag_offsets_t=None, mag_soft_iron_m=None,
-                              rest_calibration_s=0.0, declination_deg=decl)
-    return cfg, {"kp": kp, "kp_yaw": kp_yaw, "gps_accel": gps, "compass": compass, "accel_yaw": dcm_p.accel_yaw,
-                 "declination": "COMPASS_DEC" if decl is not base.declination_deg else "as the main run"}
+                              rest_calibration_s=rest_s, declination_deg=decl)
+    return cfg, {"log_start_boot_s": imu_t, "rest_calibration_s": rest_s,
+                 "kp": kp, "kp_yaw": kp_yaw, "gps_accel": gps, "compass": compass, "accel_yaw": dcm_p.accel_yaw,
+                 "loop_hz": loop_hz, "declination": "COMPASS_DEC" if "COMPASS_DEC" in prm else "as the main run",
+                 "declination_deg": decl,
+                 "autodec": None if autodec is None else (autodec[0], math.degrees(autodec[1]))}
 
 
 def _autopilot_dcm(stream: SensorStream, base: CoreConfig, t: np.ndarray, keep: np.ndarray, trim,
@@ -304,8 +353,12 @@ def _autopilot_dcm(stream: SensorStream, base: CoreConfig, t: np.ndarray, keep: 
     ref_at = _interp_reference(t_ref, e_ref, t)
 
     seeded = [None]
+    autodec = settings["autodec"]
 
     def seed(c, t_s) -> None:
+        if autodec is not None and t_s >= autodec[0] and c.declination_source != "autodec":
+            # ArduPilot's automatic declination from its home time on (again after a restart)
+            c.set_declination(math.radians(autodec[1]), "autodec")
         # every new filter (the core's start, a restart after a gap, the rebuild on the local
         # field at the first fix), once it has aligned its tilt: turned to the autopilot's heading
         f = c.filters["dcm"]

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from estimators import dcm
-from protocol.logsource import autopilot_dcm_kind
-from quadsitl.estimation import CoreConfig
+from protocol.logsource import autopilot_dcm_kind, open_log
+from quadsitl.estimation import CoreConfig, EstimatorCore
 from quadsitl.frames import GRAVITY, quat_from_euler, quat_to_euler
 from quadsitl.replay import replay
+from quadsitl.samples import ImuSample, MagSample
 
 LOGS = "/work/shared/data/logs"
 
@@ -163,12 +164,88 @@ def test_our_dcm_set_up_as_ardupilots_is_closer_to_its_dcm_than_to_its_ekf_setti
     # dronekit_la_log171: Copter 3.3-dev with the EKF primary, so AHR2 is its DCM (kp 0.1).
     # Our DCM set up as it must be closer to it than our thesis-gain DCM (2.72 / 3.16 deg
     # measured) by at least half on roll and pitch: 50 Hz point samples against ArduPilot's
-    # 400 Hz delta angles leave the rest. Measured: 1.47 / 1.09 / 5.36 deg.
+    # 400 Hz delta angles leave the rest. Yaw: ArduPilot turned to COMPASS_DEC (0) until it set
+    # its home (49.8 s into the log) and to its automatic declination (12.4 deg) only then, at
+    # its heading gain; with the IGRF declination from the first fix (33.6 s) the heading was
+    # 12.8 deg RMS off over 30-50 s and 5.36 over the window (session 9). The 2.5 deg bound is
+    # half of that. Measured: 1.49 / 1.09 / 1.45 deg.
     res = replay(_real("dronekit_la_log171.bin"), CoreConfig(attitude=("dcm",)), until_s=215.0)
     ap = res.autopilot_dcm
     assert ap["reference"] == "AHR2"
     v, main = ap["attitude_rmse_deg"], ap["main_dcm_rmse_deg"]
     assert v["roll"] < 0.6 * main["roll"] and v["pitch"] < 0.5 * main["pitch"]
+    assert v["yaw"] < 2.5
+    st = ap["settings"]
+    assert st["declination_deg"] == 0.0 and st["autodec"][0] == pytest.approx(61.285, abs=0.05)
+    assert st["autodec"][1] == pytest.approx(12.4, abs=0.2) and st["loop_hz"] == 400.0
     assert res.autopilot_dcm is not None
     assert replay(_real("dronekit_la_log171.bin"), CoreConfig(attitude=("dcm",)), until_s=40.0,
                   autopilot_dcm=False).autopilot_dcm is None
+
+
+def test_the_logs_say_when_home_was_set():
+    # ArduPilot sets its automatic declination when it sets its home (docs/replay.md). log171:
+    # DataFlash EV 25 (SET_HOME) between the 3D fix (EV 8, 33.6 s into the log) and arming
+    # (EV 10, 61.1 s); a tlog: the first HOME_POSITION the vehicle sent; none in a log without
+    # the event
+    s = open_log(_real("dronekit_la_log171.bin"))
+    t0 = next(e.t_s for e in s.events if e.kind == "imu")
+    assert s.home_s - t0 == pytest.approx(49.8, abs=0.1)
+    assert open_log(_real("ardusub_small.tlog")).home_s is not None
+    assert open_log(_real("ardusub_small.BIN")).home_s is None
+
+
+def _static_frames(t0, n, yaw_deg=0.0, dip_deg=60.0, dt=0.004, mag_every=10):
+    # a level vehicle at rest, heading yaw_deg from magnetic north; the field in body axes
+    y, d = math.radians(yaw_deg), math.radians(dip_deg)
+    mag = 50e-6 * np.array([math.cos(d) * math.cos(y), -math.cos(d) * math.sin(y), math.sin(d)])
+    for k in range(n):
+        t = t0 + k * dt
+        yield ImuSample(t, np.zeros(3), np.array([0.0, 0.0, -GRAVITY])), (MagSample(t, mag) if k % mag_every == 0 else None)
+
+
+def test_a_declination_change_keeps_the_output_and_the_compass_then_turns_it():
+    # EstimatorCore.set_declination: the filters' headings turn the other way, so no output jumps
+    # (ArduPilot's DCM attitude is in the true frame: only its earth-field reference changes);
+    # the compass then brings the heading to the new declination at the filter's gains: DCM's
+    # heading PI loop (kp_yaw 0.2, ki_yaw 0.01: e'' + 0.2 e' + 0.01 e = 0, critically damped at
+    # 0.1 /s) leaves e(t) = E (1 - 0.1 t) exp(-0.1 t) of a step E, at 60 s an overshoot of
+    # 5 exp(-6) E = 0.12 deg of the 10 deg change; bound 0.15.
+    # "No jump": the frame after the change moves no heading by more than one 4 ms step of the
+    # fastest correction, Madgwick's at most 2 beta dt = 0.019 deg (beta 0.041 rad/s), against
+    # the 10 deg a jump would be
+    cfg = CoreConfig(attitude=("dcm", "madgwick", "suh", "ferrarese"), declination_deg=0.0, mag_calibration="none",
+                     rest_calibration_s=0.0)
+    core = EstimatorCore(cfg)
+    out = None
+    for imu, mag in _static_frames(0.0, 5000):
+        out = core.process(imu, mag)
+    before = {k: quat_to_euler(np.asarray(q))[2] for k, q in out.attitude.items()}
+    core.set_declination(math.radians(10.0), "test")
+    assert core.declination_source == "test"
+    frames = _static_frames(20.0, 15000)
+    imu, mag = next(frames)
+    out = core.process(imu, None)
+    for k, q in out.attitude.items():
+        assert math.degrees(abs(quat_to_euler(np.asarray(q))[2] - before[k])) < 0.019, k
+    for imu, mag in frames:
+        out = core.process(imu, mag)
+    assert math.degrees(quat_to_euler(np.asarray(out.attitude["dcm"]))[2]) == pytest.approx(10.0, abs=0.15)
+    with pytest.raises(ValueError, match="finite"):
+        core.set_declination(float("nan"), "test")
+
+
+def test_a_late_log_gets_the_drift_ardupilots_integrator_had_learnt():
+    # ardusub_small.BIN begins 265 s after boot, the vehicle at rest: ArduPilot's DCM integrator
+    # holds the gyro drift by then, ours would start without it (without the 2 s rest mean:
+    # 1.74 / 1.34 / 5.96 deg, the roll / pitch means -1.7 / -1.3, i.e. an unlearnt 0.006 rad/s
+    # against kp 0.2). With it, and with ArduPilot's declination (COMPASS_DEC 15.0 deg: no GPS,
+    # so no automatic one), bounds 0.5 / 0.5 / 1.5 deg sit under those. Measured 0.17 / 0.11 / 0.88.
+    res = replay(_real("ardusub_small.BIN"), CoreConfig(attitude=("dcm",)), skip_s=5.0)
+    ap = res.autopilot_dcm
+    st = ap["settings"]
+    assert st["rest_calibration_s"] == 2.0 and st["log_start_boot_s"] > 60.0
+    assert st["declination_deg"] == pytest.approx(15.0, abs=1e-4) and st["autodec"] is None
+    assert st["loop_hz"] == 200.0  # SCHED_LOOP_RATE as logged
+    v = ap["attitude_rmse_deg"]
+    assert v["roll"] < 0.5 and v["pitch"] < 0.5 and v["yaw"] < 1.5

@@ -161,6 +161,17 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
                    f"({ap['reference']}), deg:")
         click.echo(f"    {'dcm-ap':10s} {_fmt(v['roll'])} {_fmt(v['pitch'])} {_fmt(v['yaw'])}"
                    f"   {_fmt(m['roll'])} {_fmt(m['pitch'])} {_fmt(m['yaw'])}")
+        dec = st.get("declination_deg")
+        if dec is not None:
+            ad = st.get("autodec")
+            when = ""
+            if ad is not None:
+                # the home time on the boot clock, shown from the log's first IMU sample
+                rel = ad[0] - st["log_start_boot_s"]
+                when = f", {ad[1]:.2f} deg (automatic) from its home time {rel:.1f} s into the log"
+            click.echo(f"    its declination {dec:.2f} deg ({st['declination']}){when}; "
+                       f"DCM loop {st['loop_hz']:g} Hz" + (f"; {st['rest_calibration_s']:g} s gyro mean at rest "
+                       f"(the log begins {st['log_start_boot_s']:.0f} s after boot)" if st["rest_calibration_s"] else ""))
     if res.position_rmse_m is not None:
         p = res.position_rmse_m
         click.echo(f"  position RMSE vs truth, m ({position}): north {_fmt(p['north'])} east {_fmt(p['east'])} "
