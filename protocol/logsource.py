@@ -233,6 +233,20 @@ DF_EV_SET_HOME = 25
 """ArduPilot's DataFlash event id (EV ``Id``) for "home set", the same from Copter 3.3 to 4.x."""
 
 
+DECLINATION_PARAMS = (("COMPASS_DEC", math.degrees), ("EKF2_MAG_DECL", float), ("ATT_MAG_DECL", float))
+"""The autopilots' own magnetic declination settings and their conversions to degrees: ArduPilot's
+COMPASS_DEC (rad), PX4's EKF2_MAG_DECL and (older PX4) ATT_MAG_DECL (deg)."""
+
+
+def log_declination(stream) -> tuple | None:
+    """``(deg, parameter name)``: the declination the log's autopilot was set to, None if the
+    log records none of :data:`DECLINATION_PARAMS`."""
+    for name, to_deg in DECLINATION_PARAMS:
+        if name in stream.params:
+            return float(to_deg(stream.params[name])), name
+    return None
+
+
 def autopilot_dcm_kind(params: dict, kinds) -> str | None:
     """Which event kind holds ArduPilot's DCM attitude: ``reference`` (ATT / ATTITUDE) when the
     log says the EKF was not used (AHRS_EKF_USE 0, or AHRS_EKF_TYPE 0), else ``reference2``

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.logsource import HilRecording, LogFormatError, SensorStream, autopilot_dcm_kind, open_log  # noqa: F401
+from protocol.logsource import log_declination
 from quadsitl.ulog import open_recording
 from quadsitl.estimation import ATTITUDE_FILTERS, POSITION_FILTERS, PRIMARY_COMPONENT, THESIS_EPOCH
 from quadsitl.estimation import CoreConfig, EstimatorCore, _yaw_rotate
@@ -456,4 +457,14 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
         return replay_hil(rec, cfg, 0.0 if skip_s is None else float(skip_s), progress)
     if igrf_from_log and rec.utc_date is not None and cfg.igrf_date == THESIS_EPOCH:
         cfg = dataclasses.replace(cfg, igrf_date=rec.utc_date)
-    return replay_stream(rec, cfg, skip_s, progress, until_s, autopilot_dcm)
+    # automatic declination: until a 3D fix (or without one) the autopilot's own setting, not
+    # the thesis site's fallback; the IGRF at the first fix takes over as before
+    own = log_declination(rec) if cfg.declination_deg is None else None
+    if own is not None:
+        cfg = dataclasses.replace(cfg, fallback_declination_deg=own[0])
+    res = replay_stream(rec, cfg, skip_s, progress, until_s, autopilot_dcm)
+    if own is not None and res.declination_source == "fallback":
+        res.declination_source = own[1]
+        res.notes.append(f"no 3D GPS fix: the declination is the log's own {own[1]}, {own[0]:.2f} deg (the "
+                         "autopilot's setting), not the IGRF")
+    return res

@@ -78,6 +78,10 @@ def _ulog_vehicle(info: dict) -> str:
     return f"{text} ({hw})" if text and hw else text or hw
 
 
+ULOG_PARAMS = ("EKF2_MAG_DECL", "ATT_MAG_DECL")
+"""PX4 parameters a replay uses: the declination its estimator was set to (deg)."""
+
+
 def read_ulog(path: str) -> SensorStream:
     """A PX4 ULog file through pyulog: first instances (multi_id 0) only; field mapping and units
     in docs/replay.md ("PX4 ULog (pyulog)")."""
@@ -261,7 +265,9 @@ def read_ulog(path: str) -> SensorStream:
         raise LogFormatError(f"{path}: a ULog file with no IMU sample")
     events = sensor_ev + imu_ev + ref_ev
     events.sort(key=lambda e: e.t_s)
-    return SensorStream(path, "ulog", events, stats, sources, utc_date, vehicle)
+    params = {k: float(v) for k, v in ulog.initial_parameters.items()
+              if k in ULOG_PARAMS and isinstance(v, (int, float)) and math.isfinite(v)}
+    return SensorStream(path, "ulog", events, stats, sources, utc_date, vehicle, params)
 
 
 def open_recording(path: str | os.PathLike, fmt: str = "auto") -> HilRecording | SensorStream:

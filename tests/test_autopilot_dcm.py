@@ -249,3 +249,10 @@ def test_a_late_log_gets_the_drift_ardupilots_integrator_had_learnt():
     assert st["loop_hz"] == 200.0  # SCHED_LOOP_RATE as logged
     v = ap["attitude_rmse_deg"]
     assert v["roll"] < 0.5 and v["pitch"] < 0.5 and v["yaw"] < 1.5
+    # the main run too turns by the log's declination when there is no fix, not the 2.5 deg
+    # fallback, which put 12.2 deg on its heading against ATT; with the CLI's 2 s gyro mean at
+    # rest (the drift, above) measured 0.91 deg
+    assert res.declination_source == "COMPASS_DEC"
+    main = replay(_real("ardusub_small.BIN"), CoreConfig(attitude=("dcm",), rest_calibration_s=2.0), skip_s=5.0,
+                  autopilot_dcm=False)
+    assert main.attitude_rmse_deg["dcm"]["yaw"] < 1.5

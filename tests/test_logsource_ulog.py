@@ -165,11 +165,14 @@ def test_replay_roll_pitch_against_ekf2(replayed, name):
     assert replayed.compared_samples > 15000
     v = replayed.attitude_rmse_deg[name]
     assert v["roll"] < 2.0 and v["pitch"] < 2.0, (name, v)
-    # heading: no GPS, so our declination is the 2.5 deg fallback while EKF2 ran with ~0 (the
-    # field it put on north, above): 2.5 deg of offset plus the compass's own scatter; measured
-    # 1.9-2.5 deg. 4 deg; the bogus in-flight calibration start this log exposed gave ~100
-    assert replayed.declination_deg == pytest.approx(2.5)
-    assert v["yaw"] < 4.0, (name, v)
+    # heading: no GPS, so our declination is the log's own ATT_MAG_DECL (0 deg, what its
+    # estimator ran with; before session 10 the thesis site's 2.5 deg fallback, which put a
+    # mean of +1.7 to +2.4 deg on the headings). Its signature is the mean: within half that
+    # offset, 1.25 deg (measured -0.83 DCM at the thesis's gains, -0.21 to -0.06 the others);
+    # RMS under 2 deg (measured 0.25-1.19); the bogus in-flight calibration start this log
+    # exposed gave ~100
+    assert replayed.declination_deg == pytest.approx(0.0) and replayed.declination_source == "ATT_MAG_DECL"
+    assert abs(replayed.attitude_mean_deg[name]["yaw"]) < 1.25 and v["yaw"] < 2.0, (name, v)
     # that start: readings from one attitude (the log's first 2 s at rest) must never start it
     assert "mag_start_linear" not in replayed.core_counters
 

@@ -33,7 +33,9 @@ def _fmt(x: float) -> str:
               help="Insist on a file kind: tlog (MAVLink), dataflash (ArduPilot .bin), ulog (PX4 ULog .ulg); "
                    "auto: decide from the file's bytes.")
 @click.option("--declination", "declination_deg", type=float, default=None,
-              help="Fixed magnetic declination, deg east.  [default: IGRF at the first GPS fix]")
+              help="Fixed magnetic declination, deg east.  [default: IGRF at the first GPS fix; before it, "
+                   "or without one, the log's own setting (ArduPilot COMPASS_DEC, PX4 EKF2_MAG_DECL / "
+                   "ATT_MAG_DECL), else 2.5]")
 @click.option("--params", "params_files", multiple=True, type=click.Path(exists=True, dir_okay=False),
               help="Filter parameters from `quadsitl tune` result files (best_<filter>.json), repeatable.")
 @click.option("--tuning", type=click.Choice(["flight", "defaults"]), default="flight", show_default=True,
