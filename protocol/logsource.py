@@ -31,6 +31,7 @@ import io
 import math
 import os
 import re
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -385,7 +386,8 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
 # --- DataFlash
 
 _SKIPPED = re.compile(r"Skipped (\d+) bad bytes")
-_BAD = re.compile(r"bad header|bad msg|Failed to parse")
+_BAD = re.compile(r"bad msg|Failed to parse")
+_BAD_HEADER = re.compile(r"bad header")  # one line per byte the reader steps over
 DF_TYPES = ["IMU", "MAG", "BARO", "GPS", "ATT", "AHR2", "MSG", "PARM", "EV"]
 
 
@@ -415,6 +417,40 @@ def _gps_utc(m) -> datetime.datetime | None:
     return gps_time - datetime.timedelta(seconds=leap)
 
 
+@contextlib.contextmanager
+def _all_output_to(sink: io.StringIO):
+    """Send stdout and stderr into ``sink``, Python's and the file descriptors' both: pymavlink's
+    compiled DataFlash indexer prints its 'bad header' lines to file descriptor 2, past
+    ``contextlib.redirect_stderr`` (thousands of lines on a damaged log)."""
+    import ctypes
+    import tempfile
+
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    try:
+        saved = (os.dup(1), os.dup(2))
+    except OSError:  # no usable descriptors (an embedding host): Python's streams only
+        with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+            yield
+        return
+    with tempfile.TemporaryFile() as tmp:
+        try:
+            os.dup2(tmp.fileno(), 1)
+            os.dup2(tmp.fileno(), 2)
+            with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+                yield
+        finally:
+            with contextlib.suppress(Exception):
+                ctypes.CDLL(None).fflush(None)  # C stdio buffers, before the descriptors go back
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+            tmp.seek(0)
+            sink.write(tmp.read().decode(errors="replace"))
+
+
 def _read_dataflash(path: str) -> SensorStream:
     from pymavlink import DFReader
 
@@ -427,7 +463,7 @@ def _read_dataflash(path: str) -> SensorStream:
     home_s = None
     t_last = None  # s, boot time of the latest timed message (3.x EV records carry no time of their own)
     captured = io.StringIO()
-    with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
+    with _all_output_to(captured):
         try:
             reader = DFReader.DFReader_binary(path)
         except Exception as exc:  # DFReader raises bare exceptions on hopeless files
@@ -496,10 +532,14 @@ def _read_dataflash(path: str) -> SensorStream:
             counts[t] = counts.get(t, 0) + 1
         stats.skipped_bytes = max(0, int(getattr(reader, "data_len", 0)) - int(getattr(reader, "offset", 0)))
     text = captured.getvalue()
-    stats.skipped_bytes += sum(int(x) for x in _SKIPPED.findall(text))
-    stats.skipped_packets += len(_BAD.findall(text)) + len(_SKIPPED.findall(text))
+    skipped_runs = _SKIPPED.findall(text)
+    stepped = sum(int(x) for x in skipped_runs)
+    # a damaged stretch: a "bad header" line per byte stepped over, then "Skipped N bad bytes"
+    # (both of pymavlink's indexers); count each byte once, each stretch as one skip
+    stats.skipped_bytes += max(stepped, len(_BAD_HEADER.findall(text)))
+    stats.skipped_packets += len(_BAD.findall(text)) + len(skipped_runs)
     if stats.skipped_bytes:
-        stats.resyncs = len(_SKIPPED.findall(text))
+        stats.resyncs = len(skipped_runs)
     if not counts.get("IMU"):
         raise LogFormatError(f"{path}: a DataFlash log with no IMU sample")
     events.sort(key=lambda e: e.t_s)

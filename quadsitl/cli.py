@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import math
+import os
 import sys
 
 import click
@@ -29,6 +31,45 @@ class Speed(click.ParamType):
         if not v > 0:
             self.fail(f"expected 'max' or a positive number, got {value!r}", param, ctx)
         return v
+
+
+class Finite(click.FloatRange):
+    """click's FloatRange that also refuses NaN and the infinities (the range check alone lets NaN
+    through: every comparison with it is false)."""
+
+    name = "float"
+
+    def convert(self, value, param, ctx):
+        v = super().convert(value, param, ctx)
+        if not math.isfinite(v):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return v
+
+
+DURATION = Finite(min=0.0, max=1e6, min_open=True)
+"""A simulated duration, s: finite, > 0, at most 1e6 s (11.6 days; the simulator keeps every frame)."""
+SEED = click.IntRange(0, 2**63 - 1)
+"""A random seed: the range the scenario files accept."""
+
+
+def check_output_file(path: str | None, option: str, prog: str) -> None:
+    """Exit 2 with one line when ``path`` cannot be written (its folder missing, not a folder, or
+    not writable; the path a folder): checked before any work, so none is lost to it."""
+    if not path:
+        return
+    folder = os.path.dirname(os.path.abspath(path))
+    why = None
+    if os.path.isdir(path):
+        why = "is a directory"
+    elif not os.path.exists(folder):
+        why = f"no such directory: {os.path.dirname(path) or '.'}"
+    elif not os.path.isdir(folder):
+        why = f"not a directory: {os.path.dirname(path)}"
+    elif not os.access(folder, os.W_OK):
+        why = f"cannot write in {os.path.dirname(path) or '.'}"
+    if why is not None:
+        click.echo(f"quadsitl {prog}: {option} {path}: {why}", err=True)
+        sys.exit(2)
 
 
 def _load_scenario(name: str, duration: float | None, seed: int | None):
@@ -92,14 +133,15 @@ def main():
 @click.option("--speed", type=Speed(), default="max", show_default=True,
               help="'max' = as fast as lock-step allows; a number paces simulated time to the wall clock (1 = real time).")
 @click.option("--no-lockstep", is_flag=True, help="Free-run: send frames without waiting for answers.")
-@click.option("--wait", "wait_s", type=float, default=10.0, show_default=True,
-              help="Give up (exit 1) when no answer arrives for this long, in wall-clock seconds.")
-@click.option("--resend", "resend_s", type=float, default=0.25, show_default=True,
-              help="Resend an unanswered frame after this many wall-clock seconds.")
+@click.option("--wait", "wait_s", type=Finite(min=0.0, min_open=True), default=10.0, show_default=True,
+              help="Give up (exit 1) when no answer arrives for this long, in wall-clock seconds (> 0).")
+@click.option("--resend", "resend_s", type=Finite(min=0.01), default=0.25, show_default=True,
+              help="Resend an unanswered frame after this many wall-clock seconds (at least 0.01: a "
+                   "loopback answer takes about 0.5 ms, and faster resends only flood the link).")
 @click.option("--control-source", type=click.Choice(["truth", "estimate"]), default=None,
               help="Fly the controller on the true state or on the estimator's answer.  [default: the scenario's, thesis: truth]")
-@click.option("--duration", type=float, default=None, help="Override the scenario's duration, simulated seconds.")
-@click.option("--seed", type=int, default=None, help="Override the scenario's random seed.")
+@click.option("--duration", type=DURATION, default=None, help="Override the scenario's duration, simulated seconds.")
+@click.option("--seed", type=SEED, default=None, help="Override the scenario's random seed.")
 @click.option("--tlog", "tlog_path", type=click.Path(dir_okay=False), default=None,
               help="Record every packet sent and received to this .tlog (timestamps from the simulated clock).")
 @click.option("--nmea", "nmea_spec", default=None,
@@ -122,6 +164,7 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
     from sitl.simulation import Simulation
 
     sc = _load_scenario(scenario_name, duration, seed)
+    check_output_file(tlog_path, "--tlog", "sim")
     if control_source is None:
         control_source = sc.control_source if estimator != "none" and not no_lockstep else "truth"
     link = None

@@ -106,7 +106,8 @@ def _compare_len(key) -> int:
     return 4 if key[1] == "ATTITUDE_QUATERNION" and key[0] != PRIMARY_COMPONENT else 6 if key[1] != "ATTITUDE_QUATERNION" else 7
 
 
-def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progress=None) -> ReplayResult:
+def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progress=None,
+               until_s: float | None = None) -> ReplayResult:
     core = EstimatorCore(config)
     names = config.attitude
     n = len(rec.frames)
@@ -127,7 +128,7 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
             est_e[name][i] = quat_to_euler(out.attitude[name])
         if fr.truth is not None:
             true_e[i] = quat_to_euler(fr.truth.q_nb)
-            if fr.imu.t_s - t0 >= skip_s:
+            if fr.imu.t_s - t0 >= skip_s and (until_s is None or fr.imu.t_s - t0 <= until_s):
                 for name in names:
                     att_err[name][i] = wrap_pi(est_e[name][i] - true_e[i])
                 pos_err[i] = out.p_n - fr.truth.p_n
@@ -160,9 +161,15 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
     if unknown:
         notes.append(f"recorded answers with no counterpart in this configuration: {', '.join(unknown)}")
     compared = int(np.sum(np.isfinite(pos_err[:, 0]))) if n else 0
+    if n and not compared:
+        span = float(t_rel[-1])
+        notes.append(f"nothing scored: the recording spans {span:.1f} s" + (
+            f", all of it inside --skip {skip_s:g} s" if span < skip_s else
+            " and holds no truth inside the window"))
     return ReplayResult(
         path=rec.path, kind=rec.kind, reference="truth", stats=rec.stats.as_dict(), frames=n,
-        duration_s=(rec.frames[-1].imu.t_s - t0) if n else 0.0, skip_s=skip_s, until_s=None, compared_samples=compared,
+        duration_s=(rec.frames[-1].imu.t_s - t0) if n else 0.0, skip_s=skip_s, until_s=until_s,
+        compared_samples=compared,
         attitude_rmse_deg={name: {ax: math.degrees(_rms(att_err[name][:, j])) for j, ax in enumerate(AXES)}
                            for name in names},
         position_rmse_m={ax: _rms(pos_err[:, j]) for j, ax in enumerate(NED_AXES)},
@@ -445,7 +452,7 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
            autopilot_dcm: bool = True) -> ReplayResult:
     """Replay the recording at ``path`` (see the module docstring).  ``skip_s``: seconds at the
     start left out of the scores (None: 0 for our tlogs, :data:`DEFAULT_SKIP_REAL_S` for real
-    logs); ``until_s``: real logs only, score up to this many seconds after the first IMU sample
+    logs); ``until_s``: score up to this many seconds after the first IMU sample
     (e.g. to leave out a crash at the end).  ``igrf_from_log``: when the config keeps the default IGRF epoch and the log carries
     a GPS date, evaluate the IGRF at the log's date.  ``autopilot_dcm``: where an ArduPilot log
     holds its DCM's attitude, also score our DCM set up as that one against it
@@ -454,7 +461,7 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
     cfg = core_config if core_config is not None else CoreConfig()
     rec = open_recording(path, fmt)
     if isinstance(rec, HilRecording):
-        return replay_hil(rec, cfg, 0.0 if skip_s is None else float(skip_s), progress)
+        return replay_hil(rec, cfg, 0.0 if skip_s is None else float(skip_s), progress, until_s)
     if igrf_from_log and rec.utc_date is not None and cfg.igrf_date == THESIS_EPOCH:
         cfg = dataclasses.replace(cfg, igrf_date=rec.utc_date)
     # automatic declination: until a 3D fix (or without one) the autopilot's own setting, not

@@ -8,6 +8,8 @@ import sys
 
 import click
 
+from quadsitl.cli import SEED, Finite, _load_scenario, check_output_file
+
 HELP = """Calibrate the scenario's compass on the ground before flight, as ArduPilot's onboard
 calibration ("compass dance") does: the vehicle is turned kinematically at the take-off point,
 14 full turns about the vertical with each face and corner of the body down in turn, while its
@@ -27,9 +29,9 @@ scale from the field's strength)."""
 @click.command(name="compass-cal", help=HELP)
 @click.option("--scenario", "scenario_name", default="thesis", show_default=True,
               help="Scenario preset name or TOML file (docs/scenarios.md).")
-@click.option("--seed", type=int, default=None,
+@click.option("--seed", type=SEED, default=None,
               help="Seed of the dance's noise stream (as the flight's).  [default: the scenario's]")
-@click.option("--duration", type=click.FloatRange(5.0, 3600.0), default=60.0, show_default=True,
+@click.option("--duration", type=Finite(5.0, 3600.0), default=60.0, show_default=True,
               help="Dance length, simulated seconds (readings = seconds x the magnetometer rate, 8 Hz "
                    "for the thesis's HMR3300).")
 @click.option("--refine/--no-refine", default=False, show_default=True,
@@ -41,10 +43,10 @@ scale from the field's strength)."""
                    "[quadsitl] mag_offsets_t (T).  [default: none]")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON (SI units).")
 def command(scenario_name, seed, duration, refine, soft_iron, out_path, as_json):
-    from quadsitl.cli import _load_scenario
     from quadsitl.compass_cal import calibrate_scenario, params_toml
 
     sc = _load_scenario(scenario_name, None, seed)
+    check_output_file(out_path, "--out", "compass-cal")
     try:
         cal = calibrate_scenario(sc, duration_s=duration, refine=refine, soft_iron=soft_iron)
     except ValueError as exc:

@@ -7,6 +7,8 @@ import sys
 
 import click
 
+from quadsitl.cli import Finite, check_output_file
+
 ATTITUDE_HELP = (
     "Attitude filters to run, comma-separated, any subset of dcm,madgwick,suh,ferrarese; the first "
     "is primary (its estimate is the lock-step answer and what the vehicle reports)."
@@ -45,7 +47,7 @@ def core_options(f):
                           "(or any TOML with COMPASS_OFS_X/Y/Z, milligauss, ArduPilot's sign, and optionally "
                           "COMPASS_DIA/ODI_* for soft iron); the magnetometer calibration starts from it. "
                           "[default: none, learnt in flight]")(f)
-    f = click.option("--gyro-cal", "gyro_cal_s", type=click.FloatRange(0.0, 600.0), default=2.0, show_default=True,
+    f = click.option("--gyro-cal", "gyro_cal_s", type=Finite(0.0, 600.0), default=2.0, show_default=True,
                      help="At most this many seconds of at-rest gyro calibration from the first frame "
                           "(running means, thesis section 1.1); the window closes as soon as the vehicle "
                           "moves (specific force off g by 0.5 m/s^2, or a rate 0.05 rad/s off the mean). "
@@ -112,13 +114,22 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
             sys.exit(2)
     try:
         names = parse_attitude(attitude)
+    except click.BadParameter as exc:
+        click.echo(f"quadsitl: --attitude {attitude}: {exc.format_message()}", err=True)
+        sys.exit(2)
+    try:
+        dec = parse_declination(declination)
+    except click.BadParameter as exc:
+        click.echo(f"quadsitl: --declination {declination}: {exc.format_message()}", err=True)
+        sys.exit(2)
+    try:
         params = params_with_gps_delay(params, position, gps_delay_s, names)  # position: a click.Choice
         if gps_accel:  # every filter's own switch too (Suh's and Ferrarese's are off by default)
             from quadsitl.estimation import params_with_gps_accel
 
             params = params_with_gps_accel(params, names)
         return CoreConfig(attitude=names, position=position,
-                          declination_deg=parse_declination(declination), gps_accel=gps_accel,
+                          declination_deg=dec, gps_accel=gps_accel,
                           params=params, rest_calibration_s=gyro_cal_s, mag_offsets_t=offsets,
                           mag_soft_iron_m=soft)
     except click.BadParameter as exc:
@@ -145,8 +156,8 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
               help="Take the GPS from NMEA GGA+VTG on this serial device or pty (as `quadsitl sim --nmea` "
                    "prints) instead of HIL_GPS.")
 @click.option("--baud", type=int, default=4800, show_default=True, help="Baud rate of --gps-serial (8N1).")
-@click.option("--idle-exit", type=float, default=None,
-              help="Exit after this many wall-clock seconds without a frame (default: run until stopped).")
+@click.option("--idle-exit", type=Finite(min=0.0, min_open=True), default=None,
+              help="Exit after this many wall-clock seconds without a frame (> 0; default: run until stopped).")
 def command(listen, attitude, position, declination, gps_accel, params_files, tuning, gyro_cal_s, compass_offsets,
             gps_delay_s, tlog_path, gcs, signing_key, gps_serial, baud, idle_exit):
     """Run the thesis filters on HIL_SENSOR / HIL_GPS and answer every frame.
@@ -161,6 +172,11 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
 
     cfg = build_core_config(attitude, position, declination, gps_accel, params_files, tuning, gyro_cal_s,
                             compass_offsets, gps_delay_s)
+    check_output_file(tlog_path, "--tlog", "estimate")
+    if listen.startswith("udpout:"):
+        click.echo(f"quadsitl estimate: --listen {listen}: the estimator listens: give udp:HOST:PORT (or "
+                   "udpin:HOST:PORT), the address to bind; the simulator sends there", err=True)
+        sys.exit(2)
     try:
         ep = parse_endpoint("udpin:" + listen[4:] if listen.startswith("udp:") else listen)
         link = UdpLink(ep)

@@ -14,7 +14,7 @@ import click
 import numpy as np
 
 from quadsitl.commands.estimate import build_core_config, core_options
-from quadsitl.cli import SCENARIO_HELP, Speed, _load_scenario, _progress_printer
+from quadsitl.cli import DURATION, SCENARIO_HELP, SEED, Speed, _load_scenario, _progress_printer, check_output_file
 
 
 def free_udp_port() -> int:
@@ -62,14 +62,20 @@ def stop_process(proc: subprocess.Popen) -> None:
 
 def flight_metrics(sim, answers, attitude_names, wall_time_s: float) -> dict:
     """Attitude RMSE per filter/axis (deg), position RMSE per axis (m), tracking RMSE (m),
-    evaluated from the plan's mission start (after take-off and settling)."""
+    evaluated from the plan's mission start (after take-off and settling; ``scored_from_s``), or
+    over the whole flight when it ends before the mission starts (``note`` says so)."""
     from quadsitl.estimation import ATTITUDE_FILTERS, PRIMARY_COMPONENT
     from quadsitl.frames import euler_error
 
     a = sim.arrays()
     n = len(a["q_nb"])
-    k0 = min(int(round(sim.plan.mission_start_s / sim.dt)), max(n - 1, 0))
-    out = {"attitude_rmse_deg": {}}
+    k0 = int(round(sim.plan.mission_start_s / sim.dt))
+    out = {"attitude_rmse_deg": {}, "scored_from_s": k0 * sim.dt}
+    if k0 >= n:
+        out["note"] = (f"the flight ends before the mission starts ({sim.plan.mission_start_s:.1f} s: take-off and "
+                       "settling): scored over the whole flight, take-off included")
+        k0 = 0
+        out["scored_from_s"] = 0.0
     frames = np.arange(k0, n)
     for name in attitude_names:
         cid = ATTITUDE_FILTERS[name][2]
@@ -126,12 +132,12 @@ def fly_once(sc, attitude, position, declination, gps_accel, control_source, spe
 
         nmea, device = attach_nmea("pty", 4800, paced=speed is not None)
         extra = ("--gps-serial", device, "--baud", "4800")
+    tlog = TlogWriter(tlog_path) if tlog_path else None  # before the child starts: nothing to orphan
     proc = start_estimator(port, attitude, position, declination, gps_accel, gcs=gcs, extra=extra,
                            params_files=params_files, tuning=tuning, gyro_cal_s=gyro_cal_s,
                            compass_offsets=compass_offsets, gps_delay_s=gps_delay_s)
     saved = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     apply_placement(placement, proc.pid)
-    tlog = TlogWriter(tlog_path) if tlog_path else None
     link = UdpLink(f"udpout:127.0.0.1:{port}")
     try:
         sim = Simulation(sc)
@@ -160,6 +166,8 @@ def format_table(m: dict, title: str) -> str:
     lines.append(f"  tracking RMSE (m): {m['tracking_rmse_m']:.3f}")
     lines.append(f"  {m['sim_time_s']:.1f} s simulated in {m['wall_time_s']:.1f} s wall: "
                  f"{m['realtime_factor']:.1f}x real time")
+    if m.get("note"):
+        lines.append(f"  note: {m['note']}")
     return "\n".join(lines)
 
 
@@ -171,8 +179,10 @@ def format_table(m: dict, title: str) -> str:
                    "(the thesis's open-loop filter comparison).")
 @click.option("--speed", type=Speed(), default="max", show_default=True,
               help="'max' = lock-step as fast as both processes allow; 1 = real time (to watch in a ground station).")
-@click.option("--duration", type=float, default=None, help="Override the scenario's duration, simulated seconds.")
-@click.option("--seed", type=int, default=None, help="Override the scenario's random seed.")
+@click.option("--duration", type=DURATION, default=None,
+              help="Override the scenario's duration, simulated seconds (the scores start after take-off "
+                   "and settling: 12.4 s into the thesis scenario).")
+@click.option("--seed", type=SEED, default=None, help="Override the scenario's random seed.")
 @click.option("--tlog", "tlog_path", default="flight.tlog", show_default=True, type=click.Path(dir_okay=False),
               help="Recording of the sensor link (frames and every answer).")
 @click.option("--each-primary", is_flag=True,
@@ -201,6 +211,7 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
     from quadsitl.nodes.sim_node import LockstepTimeout
 
     sc = _load_scenario(scenario_name, duration, seed)
+    check_output_file(tlog_path, "--tlog", "fly")
     latency = sc.sensors.gps.latency_s
     if latency and abs(latency - gps_delay_s) > 1e-9 and not as_json:
         click.echo(f"quadsitl fly: the scenario's GPS fixes are {latency:g} s old and the estimator is told "

@@ -8,6 +8,8 @@ import time
 
 import click
 
+from quadsitl.cli import DURATION, SEED, Finite, _load_scenario, check_output_file
+
 HELP = """Send the simulator's GPS as a Trimble Lassen SQ does: $GPGGA then $GPVTG once a second,
 8N1, on a pseudo-terminal or a serial port, for any NMEA consumer (gpsd, an autopilot, a logger).
 
@@ -43,27 +45,27 @@ def _speed(ctx, param, value):
               help="Line rate in bit/s, 8N1 (standard rates 300..230400).")
 @click.option("--scenario", "scenario_name", default="thesis", show_default=True,
               help="Scenario preset name or TOML file (docs/scenarios.md).")
-@click.option("--duration", type=float, default=None,
+@click.option("--duration", type=DURATION, default=None,
               help="Simulated seconds to run.  [default: the scenario's]")
-@click.option("--seed", type=int, default=None, help="Random seed.  [default: the scenario's]")
+@click.option("--seed", type=SEED, default=None, help="Random seed.  [default: the scenario's]")
 @click.option("--speed", default="1", show_default=True, callback=_speed,
               help="Real-time factor (1 = real time, bytes paced at the baud rate); 'max' = as fast "
                    "as possible, each second written whole and drained before the next (tests).")
-@click.option("--wait-consumer", "wait_s", type=float, default=0.0, show_default=True,
+@click.option("--wait-consumer", "wait_s", type=Finite(min=0.0), default=0.0, show_default=True,
               help="pty only: wait up to this many wall-clock seconds for a program to open the "
                    "device before the first fix (0 = start at once).")
-@click.option("--linger", "linger_s", type=float, default=2.0, show_default=True,
+@click.option("--linger", "linger_s", type=Finite(min=0.0), default=2.0, show_default=True,
               help="At the end, wait up to this many wall-clock seconds for the consumer to read "
                    "what is queued before closing (a pty loses unread bytes when it closes).")
 @click.option("--log", "log_path", type=click.Path(dir_okay=False, writable=True), default=None,
               help="Also write every byte sent to this file.")
 def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, log_path):
     from protocol.serial_link import SerialLinkError
-    from quadsitl.cli import _load_scenario
     from quadsitl.nodes.nmea_out import attach_nmea
     from sitl.simulation import Simulation
 
     sc = _load_scenario(scenario_name, duration, seed)
+    check_output_file(log_path, "--log", "nmea")
     log = open(log_path, "wb") if log_path else None
     try:
         out, device = attach_nmea(port, baud, paced=speed is not None, log=log)

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 
 import click
+
+from quadsitl.cli import Finite
 
 
 def _names(value: str) -> tuple:
@@ -24,15 +27,15 @@ def _fmt(x: float) -> str:
               help="Attitude filters to run, comma separated; the first is primary.")
 @click.option("--position", type=click.Choice(["kalman", "ardupilot"]), default="kalman", show_default=True,
               help="Position filter.")
-@click.option("--skip", "skip_s", type=float, default=None,
+@click.option("--skip", "skip_s", type=Finite(min=0.0), default=None,
               help="Seconds at the start left out of the scores (alignment).  [default: 0 for our tlogs, 30 for real logs]")
-@click.option("--until", "until_s", type=float, default=None,
-              help="Real logs: score only up to this many seconds after the first IMU sample.")
+@click.option("--until", "until_s", type=Finite(min=0.0, min_open=True), default=None,
+              help="Score only up to this many seconds after the first sample (after --skip).  [default: to the end]")
 @click.option("--format", "fmt", type=click.Choice(["auto", "tlog", "dataflash", "ulog"]), default="auto",
               show_default=True,
               help="Insist on a file kind: tlog (MAVLink), dataflash (ArduPilot .bin), ulog (PX4 ULog .ulg); "
                    "auto: decide from the file's bytes.")
-@click.option("--declination", "declination_deg", type=float, default=None,
+@click.option("--declination", "declination_deg", type=Finite(-180.0, 180.0), default=None,
               help="Fixed magnetic declination, deg east.  [default: IGRF at the first GPS fix; before it, "
                    "or without one, the log's own setting (ArduPilot COMPASS_DEC, PX4 EKF2_MAG_DECL / "
                    "ATT_MAG_DECL), else 2.5]")
@@ -43,17 +46,17 @@ def _fmt(x: float) -> str:
                    "default; defaults = every filter's own defaults.")
 @click.option("--gps-accel/--no-gps-accel", default=False, show_default=True,
               help="Give the filters the GPS-velocity acceleration (as `estimate --gps-accel`).")
-@click.option("--gyro-cal", "gyro_cal_s", type=click.FloatRange(0.0, 600.0), default=2.0, show_default=True,
+@click.option("--gyro-cal", "gyro_cal_s", type=Finite(0.0, 600.0), default=2.0, show_default=True,
               help="At most this many seconds of at-rest gyro calibration from the first sample, as "
                    "`estimate --gyro-cal` (closes when the vehicle moves; 0 = none).")
 @click.option("--compass-offsets", "compass_offsets", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Pre-flight compass calibration file, as `estimate --compass-offsets`.")
-@click.option("--gps-delay", "gps_delay_s", type=click.FloatRange(0.0, 2.0), default=0.0, show_default=True,
+@click.option("--gps-delay", "gps_delay_s", type=Finite(0.0, 2.0), default=0.0, show_default=True,
               help="Age of each GPS fix when it arrives, s, as `estimate --gps-delay` (give the live run's "
                    "value for the bit-for-bit check).")
-@click.option("--mag-noise", "mag_noise_ut", type=click.FloatRange(min=0.0, min_open=True), default=0.1,
+@click.option("--mag-noise", "mag_noise_ut", type=Finite(min=1e-4, max=10.0), default=0.1,
               show_default=True,
-              help="Per-axis magnetometer noise, uT, that the in-flight compass calibration's start rules "
+              help="Per-axis magnetometer noise, uT (1e-4 to 10), that the in-flight compass calibration's start rules "
                    "assume (0.1: the simulated HMR3300). A real compass is often noisier (PX4's sample log: "
                    "0.7); with the default its fits are refused and the field is used as logged.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
@@ -63,7 +66,8 @@ def _fmt(x: float) -> str:
 @click.option("--autopilot-dcm/--no-autopilot-dcm", default=True, show_default=True,
               help="ArduPilot logs holding its DCM's attitude (ATT when the EKF was off, else AHR2 / AHRS2): "
                    "also run our DCM set up as that one (the log's AHRS_RP_P / AHRS_YAW_P, AHRS_GPS_USE, "
-                   "COMPASS_USE; heading seeded from it) and score it against it.")
+                   "COMPASS_USE, COMPASS_DEC and the moment its automatic declination took over; heading "
+                   "seeded from it) and score it against it.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, params_files, tuning, gps_accel,
@@ -78,6 +82,16 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
     from quadsitl.estimation import CoreConfig
     from quadsitl.replay import replay
 
+    if skip_s is not None and until_s is not None and until_s <= skip_s:
+        click.echo(f"quadsitl replay: --until {until_s:g} must be greater than --skip {skip_s:g}: nothing would be "
+                   "scored", err=True)
+        sys.exit(2)
+    if out_dir is not None:
+        try:  # before the replay, so that a bad --out cannot lose it
+            os.makedirs(out_dir, exist_ok=True)
+        except OSError as exc:
+            click.echo(f"quadsitl replay: --out {out_dir}: {exc.strerror or exc}", err=True)
+            sys.exit(2)
     try:
         from quadsitl.commands.estimate import load_params
         from quadsitl.estimation import FLIGHT_PARAMS

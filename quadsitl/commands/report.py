@@ -9,6 +9,8 @@ import sys
 
 import click
 
+from quadsitl.cli import Finite
+
 from quadsitl.thesis_tables import THESIS_ATTITUDE_RMSE_DEG as THESIS_ATT  # tables 3.2 / 3.3
 
 SCENARIOS = ("thesis", "thesis-bias10")
@@ -412,8 +414,8 @@ def _params_doc(tuning: str, params_files, base: dict) -> dict:
 @click.command("report")
 @click.option("--seeds", type=click.IntRange(1, 1000), default=10, show_default=True,
               help="Flights per scenario (seeds 1..N).")
-@click.option("--duration", type=click.FloatRange(min=15.0), default=None,
-              help="Simulated seconds per flight.  [default: the scenario's, 250 s]")
+@click.option("--duration", type=Finite(min=15.0, max=1e5), default=None,
+              help="Simulated seconds per flight (15 to 1e5).  [default: the scenario's, 250 s]")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="report", show_default=True,
               help="Directory for the PNG figures.")
 @click.option("--json", "as_json", is_flag=True, help="Print the tables as JSON (no wall-clock values).")
@@ -425,7 +427,7 @@ def _params_doc(tuning: str, params_files, base: dict) -> dict:
                    "(60 s of simulated ground readings, its own random stream; the flight is "
                    "unchanged) and start those cores from its hard-iron fit (CoreConfig.mag_offsets_t, "
                    "tesla; docs/compass_cal.md). The thesis's tables never use it.")
-@click.option("--gyro-cal", "gyro_cal_s", type=click.FloatRange(0.0, 600.0), default=2.0, show_default=True,
+@click.option("--gyro-cal", "gyro_cal_s", type=Finite(0.0, 600.0), default=2.0, show_default=True,
               help="For the calibrated tables: seconds (at most) of at-rest gyro calibration at the "
                    "start of each flight, thesis section 1.1's running means "
                    "(CoreConfig.rest_calibration_s); the window closes when the vehicle moves "
@@ -452,6 +454,12 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
 
     base = dict(FLIGHT_PARAMS) if tuning == "flight" else {}
     base.update(load_params(params_files))  # exit 2 on a bad file
+    if not no_plots:
+        try:  # before the flights, so that a bad --out cannot lose them
+            os.makedirs(out_dir, exist_ok=True)
+        except OSError as exc:
+            click.echo(f"quadsitl report: --out {out_dir}: {exc.strerror or exc}", err=True)
+            sys.exit(2)
     tasks = [(sc, s, duration, s == 1 and not no_plots, compass_cal, gyro_cal_s, base)
              for sc in SCENARIOS for s in range(1, seeds + 1)]
     results = []

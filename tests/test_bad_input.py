@@ -1,0 +1,127 @@
+"""Bad input on the command line: one clear line naming the option, exit status 2, before any
+work is done (so none is lost), and nothing silently wrong. The cases come from a session-10
+audit of every command (each option's --help gives its range)."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+from click.testing import CliRunner
+
+from protocol.logsource import open_log
+from quadsitl.cli import main
+
+from test_replay import write_hil_tlog
+
+LOG171 = "/work/shared/data/logs/dronekit_la_log171.bin"
+
+
+def _run(args):
+    return CliRunner().invoke(main, args)
+
+
+@pytest.mark.parametrize("args, option", [
+    (["--duration", "inf"], "--duration"),
+    (["--duration", "nan"], "--duration"),
+    (["--duration", "0"], "--duration"),
+    (["--duration", "1e12"], "--duration"),  # the simulator keeps every frame: 146 TiB
+    (["--seed", "-1"], "--seed"),
+    (["--resend", "0"], "--resend"),  # resending every loop floods the link (448806 resends in 1 s)
+    (["--wait", "nan"], "--wait"),  # would wait forever
+    (["--wait", "-1"], "--wait"),
+])
+def test_sim_options_out_of_range(args, option):
+    r = _run(["sim", "--estimator", "none", *args])
+    assert r.exit_code == 2 and option in r.output, r.output
+
+
+@pytest.mark.parametrize("command", [["fly"], ["nmea", "--port", "pty"], ["report", "--seeds", "1"]])
+def test_durations_and_seeds_everywhere(command):
+    for args in (["--duration", "nan"], ["--duration", "inf"]):
+        r = _run([*command, *args])
+        assert r.exit_code == 2 and "--duration" in r.output, (command, args, r.output)
+    if command[0] != "report":
+        r = _run([*command, "--seed", "-1"])
+        assert r.exit_code == 2 and "--seed" in r.output, r.output
+
+
+@pytest.mark.parametrize("args", [["sim", "--estimator", "none"], ["fly"], ["estimate", "--gcs", "none"]])
+def test_a_tlog_that_cannot_be_written_is_refused_first(tmp_path, args):
+    # before the flight (and before fly starts its estimator process): nothing is lost or orphaned
+    r = _run([*args, "--tlog", str(tmp_path / "nodir" / "x.tlog")])
+    assert r.exit_code == 2 and "no such directory" in r.output, r.output
+    (tmp_path / "afile").write_text("")
+    r = _run([*args, "--tlog", str(tmp_path / "afile" / "x.tlog")])
+    assert r.exit_code == 2 and "not a directory" in r.output, r.output
+
+
+def test_other_output_paths_are_checked_before_the_work(tmp_path):
+    (tmp_path / "afile").write_text("")
+    r = _run(["compass-cal", "--out", str(tmp_path / "nodir" / "c.toml")])
+    assert r.exit_code == 2 and "--out" in r.output, r.output
+    r = _run(["nmea", "--port", "pty", "--log", str(tmp_path / "nodir" / "n.log")])
+    assert r.exit_code == 2 and "--log" in r.output, r.output
+    # report: its --out is made before the flights (it used to fail after them, tables lost)
+    r = _run(["report", "--seeds", "1", "--duration", "15", "--workers", "1", "--out", str(tmp_path / "afile" / "sub")])
+    assert r.exit_code == 2 and "--out" in r.output and "flights" not in r.output, r.output
+
+
+def test_estimate_listen_must_be_an_address_to_bind():
+    r = _run(["estimate", "--listen", "udpout:127.0.0.1:14560", "--gcs", "none"])
+    assert r.exit_code == 2 and "--listen" in r.output, r.output
+    r = _run(["estimate", "--idle-exit", "nan", "--gcs", "none"])
+    assert r.exit_code == 2 and "--idle-exit" in r.output, r.output
+
+
+def test_fly_shorter_than_the_take_off_says_what_it_scored(tmp_path):
+    # the thesis scenario's mission starts 12.4 s in: a 2 s flight used to be scored on its last
+    # frame alone, silently; now over the whole flight, and it says so
+    r = _run(["fly", "--duration", "2", "--json", "--quiet", "--tlog", str(tmp_path / "f.tlog")])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output)
+    assert doc["scored_from_s"] == 0.0 and "before the mission starts" in doc["note"]
+
+
+@pytest.fixture(scope="module")
+def own_tlog(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bad") / "own.tlog"
+    write_hil_tlog(path, duration_s=3.0)
+    return path
+
+
+def test_replay_window_and_values(own_tlog, tmp_path):
+    r = _run(["replay", str(own_tlog), "--skip", "2", "--until", "1"])
+    assert r.exit_code == 2 and "--until" in r.output and "--skip" in r.output, r.output
+    for opt, val in (("--declination", "nan"), ("--declination", "1e6"), ("--skip", "-5"), ("--until", "0"),
+                     ("--mag-noise", "50")):
+        r = _run(["replay", str(own_tlog), opt, val])
+        assert r.exit_code == 2 and opt in r.output, (opt, val, r.output)
+    # our own tlogs honour --until, and a window past the end says nothing was scored
+    full = json.loads(_run(["replay", str(own_tlog), "--json", "--quiet", "--declination", "2.5"]).output)
+    cut = json.loads(_run(["replay", str(own_tlog), "--json", "--quiet", "--declination", "2.5", "--until",
+                           "1.5"]).output)
+    assert 0 < cut["compared_samples"] < full["compared_samples"] and cut["until_s"] == 1.5
+    empty = json.loads(_run(["replay", str(own_tlog), "--json", "--quiet", "--declination", "2.5", "--skip",
+                             "10"]).output)
+    assert empty["compared_samples"] == 0 and any("nothing scored" in n for n in empty["notes"])
+    (tmp_path / "afile").write_text("")
+    r = _run(["replay", str(own_tlog), "--out", str(tmp_path / "afile" / "figs")])
+    assert r.exit_code == 2 and "--out" in r.output, r.output
+
+
+def test_a_damaged_dataflash_log_is_counted_not_printed(tmp_path, capfd):
+    # pymavlink's compiled indexer prints a "bad header" line per byte it steps over to file
+    # descriptor 2 (3000 lines here, 122871 for 5 MB of garbage), past Python's redirection:
+    # the reader now captures the descriptors and counts the stretch
+    if not os.path.exists(LOG171):
+        pytest.skip(f"{LOG171} absent (real logs live in /work/shared/data/logs)")
+    data = open(LOG171, "rb").read()
+    p = tmp_path / "spliced.bin"
+    p.write_bytes(data[:200000] + bytes(3000) + data[200000:])  # zeros: no header can form in them
+    s = open_log(p)
+    out, err = capfd.readouterr()
+    assert "bad header" not in out + err
+    assert s.stats.skipped_bytes == 3000 and s.stats.resyncs == 1
+    assert len(s.of_kind("imu")) >= len(open_log(LOG171).of_kind("imu")) - 1
