@@ -417,7 +417,9 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
     elif config.mag_calibration == "crassidis" and config.mag_offsets_t is None and not any(
             k in core.counters for k in ("mag_start_known_norm", "mag_start_linear")):
         refused = {k.rsplit("_", 1)[-1]: v for k, v in core.counters.items() if k.startswith("mag_start_linear_")}
-        why = ", ".join(f"{k} {v}" for k, v in sorted(refused.items())) or "not enough spread of attitudes"
+        what = {"implausible": "an implausible field norm", "residual": "a residual above the assumed noise"}
+        why = ", ".join(f"{v} for {what.get(k, k)}" for k, v in sorted(refused.items())) or \
+            "not enough spread of attitudes"
         notes.append(f"the in-flight compass calibration never started (fits refused: {why}; the residual rule "
                      f"assumes {config.mag_noise_std_t * 1e6:g} uT of noise): the filters used the log's field as "
                      "logged (an autopilot logs it already calibrated)")

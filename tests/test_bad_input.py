@@ -125,3 +125,10 @@ def test_a_damaged_dataflash_log_is_counted_not_printed(tmp_path, capfd):
     assert "bad header" not in out + err
     assert s.stats.skipped_bytes == 3000 and s.stats.resyncs == 1
     assert len(s.of_kind("imu")) >= len(open_log(LOG171).of_kind("imu")) - 1
+
+
+def test_params_for_a_filter_not_running_are_reported():
+    # a tune result for Suh given to a run of DCM alone changed nothing, silently
+    p = os.path.join(os.path.dirname(__file__), "..", "params", "broad", "best_suh.json")
+    r = CliRunner().invoke(main, ["estimate", "--attitude", "dcm", "--params", p, "--gcs", "none", "--idle-exit", "0.2"])
+    assert "parameters for suh, which this run does not use" in r.output, r.output

@@ -99,7 +99,8 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
     from quadsitl.estimation import FLIGHT_PARAMS, CoreConfig, params_with_gps_delay
 
     params = dict(FLIGHT_PARAMS) if tuning == "flight" else {}
-    params.update(load_params(params_files))
+    from_files = load_params(params_files)
+    params.update(from_files)
     offsets = soft = None
     if compass_offsets is not None:
         from quadsitl.compass_cal import read_calibration_toml
@@ -117,6 +118,10 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
     except click.BadParameter as exc:
         click.echo(f"quadsitl: --attitude {attitude}: {exc.format_message()}", err=True)
         sys.exit(2)
+    idle = sorted(n for n in from_files if n not in names and n != position)
+    if idle:
+        click.echo(f"quadsitl: --params: parameters for {', '.join(idle)}, which this run does not use "
+                   f"(--attitude {','.join(names)}, --position {position}): ignored", err=True)
     try:
         dec = parse_declination(declination)
     except click.BadParameter as exc:
