@@ -66,20 +66,61 @@ class Trial:
                      self.q_ref[:n], self.movement[:n])
 
 
+class NotABroadTrial(ValueError):
+    """A file is not a readable BROAD trial (damaged, not a .mat file, or without BROAD's
+    variables); the message names the file and what was wrong."""
+
+
+BROAD_VARIABLES = ("imu_acc", "imu_gyr", "imu_mag", "movement", "opt_quat", "sampling_rate")
+
+
 def load_trial(path) -> Trial:
+    """One BROAD trial; :class:`NotABroadTrial` naming the file when it cannot be one."""
+    import zlib
+
     import scipy.io as sio
+    from scipy.io.matlab import MatReadError
 
     p = Path(path)
-    d = sio.loadmat(p)
-    return Trial(
-        name=p.stem,
-        rate_hz=float(np.asarray(d["sampling_rate"]).ravel()[0]),
-        gyro_s=np.ascontiguousarray(d["imu_gyr"], dtype=float),
-        accel_s=np.ascontiguousarray(d["imu_acc"], dtype=float),
-        mag_s=np.ascontiguousarray(d["imu_mag"], dtype=float),
-        q_ref=np.ascontiguousarray(d["opt_quat"], dtype=float),
-        movement=np.asarray(d["movement"]).ravel().astype(bool),
-    )
+
+    def bad(why: str) -> NotABroadTrial:
+        return NotABroadTrial(f"{p}: not a BROAD trial ({why})")
+
+    try:
+        d = sio.loadmat(p)
+    except FileNotFoundError:
+        raise bad("no such file") from None
+    except (OSError, ValueError, LookupError, TypeError, EOFError, MatReadError, zlib.error) as exc:
+        # scipy's reading of a truncated or foreign file: OSError "could not read bytes",
+        # MatReadError, ValueError "Unknown mat file type", IndexError on a few stray bytes
+        raise bad(f"not a readable MATLAB file: {type(exc).__name__}: {exc}") from None
+    missing = [k for k in BROAD_VARIABLES if k not in d]
+    if missing:
+        raise bad(f"without any of BROAD's variables {', '.join(BROAD_VARIABLES)}" if len(missing) == len(BROAD_VARIABLES)
+                  else f"without BROAD's variable(s) {', '.join(missing)}")
+    try:
+        rate = np.asarray(d["sampling_rate"], dtype=float).ravel()
+        tr = Trial(
+            name=p.stem,
+            rate_hz=float(rate[0]) if rate.size == 1 else math.nan,
+            gyro_s=np.ascontiguousarray(d["imu_gyr"], dtype=float),
+            accel_s=np.ascontiguousarray(d["imu_acc"], dtype=float),
+            mag_s=np.ascontiguousarray(d["imu_mag"], dtype=float),
+            q_ref=np.ascontiguousarray(d["opt_quat"], dtype=float),
+            movement=np.asarray(d["movement"]).ravel().astype(bool),
+        )
+    except (ValueError, TypeError) as exc:
+        raise bad(f"a variable is not numeric: {exc}") from None
+    if not (math.isfinite(tr.rate_hz) and tr.rate_hz > 0):
+        raise bad(f"sampling_rate: expected one positive number (Hz), got {d['sampling_rate']!r}")
+    n = tr.gyro_s.shape[0] if tr.gyro_s.ndim else 0
+    for name, arr, cols in (("imu_gyr", tr.gyro_s, 3), ("imu_acc", tr.accel_s, 3), ("imu_mag", tr.mag_s, 3),
+                            ("opt_quat", tr.q_ref, 4)):
+        if arr.ndim != 2 or arr.shape != (n, cols):
+            raise bad(f"{name}: expected {n} x {cols} samples, got shape {arr.shape}")
+    if tr.movement.shape != (n,):
+        raise bad(f"movement: expected {n} samples, got shape {tr.movement.shape}")
+    return tr
 
 
 def trial_paths(directory) -> list:

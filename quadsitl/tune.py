@@ -39,6 +39,8 @@ import json
 import math
 import os
 import time
+import zipfile
+import zlib
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
@@ -184,6 +186,24 @@ def load_params_file(path):
     return name, make_params(name, values)
 
 
+def read_results(path) -> dict:
+    """A ``tune_<filter>.json`` results file for ``--resume``; :class:`TuneError` naming the file
+    when it is not one (unreadable, not JSON, or without the config and trials it records)."""
+    path = Path(path)
+    hint = "delete it, or run without --resume to start afresh (that overwrites it)"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:  # json.JSONDecodeError is a ValueError
+        raise TuneError(f"{path}: not a valid tune results file ({exc}); {hint}") from None
+    trials = data.get("trials") if isinstance(data, dict) else None
+    if not (isinstance(data, dict) and isinstance(data.get("config"), dict) and isinstance(trials, list)
+            and all(isinstance(t, dict) and isinstance(t.get("key"), str) and isinstance(t.get("params"), dict)
+                    and isinstance(t.get("cost"), (int, float)) and "method" in t for t in trials)):
+        raise TuneError(f"{path}: not a valid tune results file (expected 'config' and 'trials' with each "
+                        f"trial's key, method, params and cost); {hint}")
+    return data
+
+
 # ------------------------------------------------------------------------------- flights
 
 
@@ -317,29 +337,79 @@ def record_cached_flight(flight: dict) -> dict:
 
 
 _LOADED: dict = {}
+# the arrays a cache file holds (record_cached_flight's keys): a file without one is damaged
+CACHE_ARRAYS = ("t_s", "q_true", "p_true", "v_true", "bg_true", "ba_true", "gyro_b", "accel_b", "mag_b", "ref_n",
+                "dt", "declination_rad", "inclination_rad", "q_dcm", "a_n", "p_core", "gps", "baro", "origin",
+                "pf_origin", "mission_start_s")
+# what numpy and zipfile raise on a truncated or overwritten .npz
+_BAD_NPZ = (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError, zlib.error)
+
+
+def _cache_problem(path: Path) -> str | None:
+    """Why the cache file at ``path`` is unusable (truncated, not a zip, a member damaged or
+    missing), or None when it is sound. Reads the members' checksums, not the arrays."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            damaged = zf.testzip()
+            names = set(zf.namelist())
+    except _BAD_NPZ as exc:
+        return f"{type(exc).__name__}: {exc}"
+    if damaged is not None:
+        return f"member {damaged} fails its checksum"
+    missing = [k for k in CACHE_ARRAYS if f"{k}.npy" not in names]
+    return f"without the array(s) {', '.join(missing)}" if missing else None
+
+
+def _warn_rebuild(path: Path, why: str) -> None:
+    import sys
+
+    print(f"quadsitl tune: warning: cache file {path} is damaged ({why}); rebuilding it", file=sys.stderr)
+
+
+def _write_cache(flight: dict, path: Path) -> None:
+    data = record_cached_flight(flight)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+    np.savez(tmp, **data)
+    os.replace(tmp, path)
 
 
 def prepare_flight(flight: dict) -> str:
-    """Make sure the flight's cache file exists (simulate it if not); returns its path.
+    """Make sure the flight's cache file exists and is sound (simulate it if not, and again over
+    a damaged file, with a one-line warning on stderr: it is a cache); returns its path.
     Top-level and picklable: what a worker runs when the cache is not on its file system."""
     path = cache_path(flight)
-    if not path.exists():
-        data = record_cached_flight(flight)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-        np.savez(tmp, **data)
-        os.replace(tmp, path)
+    if path.exists():
+        why = _cache_problem(path)
+        if why is None:
+            return str(path)
+        _warn_rebuild(path, why)
+    _write_cache(flight, path)
     return str(path)
 
 
+def _read_cache(path: Path) -> dict:
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files}
+    missing = [k for k in CACHE_ARRAYS if k not in data]
+    if missing:
+        raise KeyError(f"without the array(s) {', '.join(missing)}")
+    return data
+
+
 def load_flight(flight: dict) -> dict:
-    path = Path(prepare_flight(flight))
-    key = str(path)
+    key = str(cache_path(flight))
     if key not in _LOADED:
+        path = Path(prepare_flight(flight))
+        try:
+            data = _read_cache(path)
+        except _BAD_NPZ as exc:  # damaged in a way the checksums do not show: rebuild once
+            _warn_rebuild(path, f"{type(exc).__name__}: {exc}")
+            _write_cache(flight, path)
+            data = _read_cache(path)
         if len(_LOADED) >= 8:
             _LOADED.pop(next(iter(_LOADED)))
-        with np.load(path) as z:
-            _LOADED[key] = {k: z[k] for k in z.files}
+        _LOADED[key] = data
     return _LOADED[key]
 
 
@@ -572,8 +642,11 @@ class TuneConfig:
             raise TuneError(f"method: expected one of {METHODS}, got {self.method!r}")
         if not (isinstance(self.trials, int) and self.trials >= 3):
             raise TuneError(f"trials: expected an integer >= 3 (one per stage), got {self.trials!r}")
-        if self.duration_s is not None and not self.duration_s >= 15.0:
-            raise TuneError(f"duration: expected >= 15 s (take-off and settling last 12.4 s), got {self.duration_s}")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and 15.0 <= self.duration_s <= 1e6):
+            raise TuneError(f"duration: expected a finite number of seconds in [15, 1e6] (take-off and settling "
+                            f"last 12.4 s), got {self.duration_s}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise TuneError(f"seed: expected an integer >= 0, got {self.seed!r}")
 
     def identity(self) -> dict:
         """What must match for --resume to continue a results file."""
@@ -607,7 +680,7 @@ class Runner:
         self.t0 = time.monotonic()
         path = cfg.results_path
         if resume and path.exists():
-            data = json.loads(path.read_text(encoding="utf-8"))
+            data = read_results(path)
             if data.get("config") != cfg.identity():
                 raise TuneError(f"{path}: written for {data.get('config')}, asked to resume {cfg.identity()}")
             self.trials = {t["key"]: t for t in data["trials"]}
@@ -827,13 +900,22 @@ def run_tune(cfg: TuneConfig, executor, resume: bool = False, stop_after=None, p
         "cost_after": best["best_cost"],
         "best_metrics": run.trials[_key_of(run, best["best_params"])]["metrics"],
     }
+    # the best trial is written even when it is worse than the defaults (the search's result, for
+    # the record), flagged so that nobody takes it for an improvement (docs/tune.md, "Output")
+    beat = best["best_cost"] < before["cost"]
+    summary["beat_defaults"] = beat
     best_file = out / f"best_{name}.json"
-    best_file.write_text(json.dumps({
+    record = {
         "filter": name, "params_class": f"{params_class(name).__module__}.{params_class(name).__name__}",
         "params": best["best_params"], "cost": best["best_cost"], "cost_before": before["cost"],
+        "beat_defaults": beat,
         "cost_kind": cfg.cost, "cost_function": cost_text(name, cfg.cost),
         "usage": "dataclasses.replace(<params class>(), **params); quadsitl.tune.load_params_file(path)",
-    }, indent=1), encoding="utf-8")
+    }
+    if not beat:
+        record["note"] = (f"no trial beat the defaults (cost {before['cost']:.5g}): these are the best trial's "
+                          f"params (cost {best['best_cost']:.5g}), not an improvement; keep the defaults")
+    best_file.write_text(json.dumps(record, indent=1), encoding="utf-8")
     summary["best_params_file"] = best_file.name
     return summary
 

@@ -2,7 +2,9 @@
 plan, duration and seed (every key with its unit: docs/scenarios.md).
 
 Presets ship in ``sitl/presets/*.toml`` and are loaded by name (``thesis``, ``thesis-bias10``,
-``iris``, ``hover``, ``steps``, ``waypoints``); ``load_scenario(path)`` takes a user file.  A file
+``iris``, ``hover``, ``steps``); ``load_scenario(path)`` takes a user file.  A bare preset name
+is the preset even when the current directory holds a file or folder of that name; a name with
+a directory separator or a ``.toml`` suffix is always a path, and a path must be a file.  A file
 may start from a preset (``[scenario] base = "thesis"``) and override single keys.  Every error
 is a :class:`ScenarioError` naming the file, the key and what was expected.
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -101,21 +104,38 @@ def preset_names() -> list:
     return sorted(p.name[:-5] for p in resources.files("sitl").joinpath(PRESET_DIR).iterdir() if p.name.endswith(".toml"))
 
 
+def _is_path(name: str) -> bool:
+    """A name with a directory separator or a ``.toml`` suffix is always a path."""
+    return any(sep and sep in name for sep in (os.sep, os.altsep, "/")) or name.endswith(".toml")
+
+
 def _read_toml(path_or_name: str) -> tuple[dict, str]:
+    """Resolve a preset name or a file path (docs/scenarios.md, first section): a bare name
+    that is a shipped preset is the preset, even when the current directory holds a file or a
+    folder of that name; anything else is a path and must be a file."""
+    if not isinstance(path_or_name, str) or not path_or_name.strip():
+        raise ScenarioError(
+            f"{path_or_name!r}: expected a preset name ({', '.join(preset_names())}) or a scenario file path"
+        )
+    if not _is_path(path_or_name) and path_or_name in preset_names():
+        res = resources.files("sitl").joinpath(PRESET_DIR, f"{path_or_name}.toml")
+        return tomllib.loads(res.read_text(encoding="utf-8")), f"preset {path_or_name}"
     p = Path(path_or_name)
-    if p.suffix == ".toml" or p.exists():
-        if not p.exists():
-            raise ScenarioError(f"{p}: no such scenario file")
+    if _is_path(path_or_name) or p.exists():
+        if p.is_dir():
+            raise ScenarioError(f"{path_or_name}: is a directory, expected a scenario file (.toml)")
+        if not p.is_file():
+            raise ScenarioError(f"{path_or_name}: no such scenario file" if not p.exists()
+                                else f"{path_or_name}: not a regular file, expected a scenario file (.toml)")
         try:
             return tomllib.loads(p.read_text(encoding="utf-8")), str(p)
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
-    res = resources.files("sitl").joinpath(PRESET_DIR, f"{path_or_name}.toml")
-    if not res.is_file():
-        raise ScenarioError(
-            f"{path_or_name!r}: neither a scenario file nor a preset; presets are {', '.join(preset_names())}"
-        )
-    return tomllib.loads(res.read_text(encoding="utf-8")), f"preset {path_or_name}"
+            raise ScenarioError(f"{path_or_name}: not valid TOML: {exc}") from None
+        except OSError as exc:
+            raise ScenarioError(f"{path_or_name}: cannot read the scenario file: {exc.strerror or exc}") from None
+    raise ScenarioError(
+        f"{path_or_name!r}: neither a scenario file nor a preset; presets are {', '.join(preset_names())}"
+    )
 
 
 def _merge(base: dict, over: Mapping) -> dict:
@@ -253,6 +273,7 @@ def _build(data: dict, src: str) -> Scenario:
     except (KeyError, ValueError) as exc:
         raise ValueError(f"[sensors] preset: {exc}") from None
     sensors = _prefixed("[sensors]", SensorSet.from_mapping, sens_table, "[sensors]", base_set)
+    sensors = _imu_at_frame_rate(sensors, sens_table, rate)
 
     wind = _prefixed("[wind]", WindParams.from_mapping, data.get("wind", {}), "[wind]")
 
@@ -284,6 +305,25 @@ def _build(data: dict, src: str) -> Scenario:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"[plan] {exc}") from None
     return sc
+
+
+def _imu_at_frame_rate(sensors: SensorSet, sens_table: Mapping, frame_rate_hz: float) -> SensorSet:
+    """The IMU is sampled once per frame: a ``[sensors.imu] rate_hz`` the file sets must equal
+    ``[scenario] frame_rate_hz``; one it leaves to the sensor preset follows the frame rate."""
+    import dataclasses
+
+    imu_table = sens_table.get("imu", {})
+    if isinstance(imu_table, Mapping) and "rate_hz" in imu_table:
+        if not math.isclose(sensors.imu.rate_hz, frame_rate_hz, rel_tol=1e-12):
+            raise ValueError(
+                f"[sensors.imu] rate_hz = {sensors.imu.rate_hz:g} differs from [scenario] frame_rate_hz = "
+                f"{frame_rate_hz:g}: the IMU is sampled once per frame; expected the two equal "
+                "(or leave [sensors.imu] rate_hz out: it follows the frame rate)"
+            )
+        return sensors
+    if sensors.imu.rate_hz == frame_rate_hz:
+        return sensors
+    return dataclasses.replace(sensors, imu=dataclasses.replace(sensors.imu, rate_hz=frame_rate_hz))
 
 
 def _checked_keys(table: Mapping, where: str, cls) -> dict:

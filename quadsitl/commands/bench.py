@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import click
 
@@ -23,7 +24,13 @@ def command(repeats, samples, runs, scenario_name, as_json, quiet):
     frame and a HIL_SENSOR encode/decode, beside the thesis's MATLAB figures and the peers
     (ahrs, vqf: `pip install quadsitl[peers]`) measured in the same run on the same data."""
     from quadsitl import bench
+    from sitl.scenario import ScenarioError, load_scenario
 
+    try:  # before any work: a bad scenario is one line and exit 2, as in the other commands
+        load_scenario(scenario_name)
+    except ScenarioError as exc:
+        click.echo(f"quadsitl: bad scenario: {exc}", err=True)
+        sys.exit(2)
     if not quiet:
         click.echo(f"making the data: {samples} samples of the {scenario_name} flight ...", err=True)
     data = bench.make_data(samples, scenario_name)

@@ -4,6 +4,8 @@ beside BROAD's published Madgwick and Mahony results (docs/report.md)."""
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
 import click
 
@@ -39,9 +41,19 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
                 click.echo(f"quadsitl broad: --params {f} replaces {sources[name]} for {name}", err=True)
             params[name], sources[name] = prm, str(f)
     d = broad.default_dir() if directory is None else directory
+    if not Path(d).is_dir():
+        click.echo(f"quadsitl broad: {d}: no such directory"
+                   + (" (the default BROAD location; give DIRECTORY)" if directory is None else ""), err=True)
+        sys.exit(2)
     paths = broad.trial_paths(d)
     if not paths:
         raise click.ClickException(f"no BROAD .mat trials in {d}")
+    try:  # every trial readable before any filter runs: a damaged file costs no finished work
+        for p in paths:
+            broad.load_trial(p)
+    except broad.NotABroadTrial as exc:
+        click.echo(f"quadsitl broad: {exc}", err=True)
+        sys.exit(2)
     fn = partial(broad.evaluate_trial, n_samples=samples, params=params)
     results = []
     from quadsitl.progress import progress

@@ -8,6 +8,8 @@ import sys
 
 import click
 
+from quadsitl.cli import SEED, Finite
+
 COSTS_HELP = (
     "Costs (mean over the flights; |.| = norm over the 3 axes of the per-axis RMSE from the end of "
     "take-off; attitude deg, biases SI): suh 5|att| + |b_a| + 20|b_g| (thesis eq. 3.21); ferrarese "
@@ -37,7 +39,8 @@ COSTS_HELP = (
               help="Evaluations per search method (each = one filter run per flight).")
 @click.option("--workers", type=click.IntRange(1, 256), default=1, show_default=True,
               help="Local worker processes (or threads of dask:local). The result does not depend on it.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seeds the flights and every trial.")
+@click.option("--seed", type=SEED, default=0, show_default=True,
+              help="Seeds the flights and every trial (an integer >= 0).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="tune", show_default=True,
               help="Output directory (results, best params, plots, cache/ of flights).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON (no wall-clock values).")
@@ -46,8 +49,8 @@ COSTS_HELP = (
                    "(a running dask scheduler, e.g. dask:tcp://10.0.0.5:8786; needs quadsitl[cluster]).")
 @click.option("--resume", is_flag=True, help="Continue OUT/tune_FILTER.json without redoing its trials.")
 @click.option("--method", type=click.Choice(["staged", "de", "both"]), default="both", show_default=True)
-@click.option("--duration", type=click.FloatRange(min=15.0), default=None,
-              help="Flight length, s  [default: the scenario's, 250 s].")
+@click.option("--duration", type=Finite(min=15.0, max=1e6), default=None,
+              help="Flight length, s, finite, 15 to 1e6  [default: the scenario's, 250 s].")
 @click.option("--flights", type=click.IntRange(1, 100), default=2, show_default=True,
               help="Flights each trial is averaged over.")
 @click.option("--stop-after", type=click.IntRange(min=0), default=None, hidden=True,
@@ -67,6 +70,14 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
         ex, close = tune.make_executor(executor, workers)
     except tune.TuneError as exc:
         raise click.UsageError(str(exc)) from None
+    done = 0
+    if resume and cfg.results_path.exists():  # checked before any flight is simulated
+        try:
+            done = sum(1 for k in tune.read_results(cfg.results_path)["trials"] if not k["key"].startswith("ref/"))
+        except tune.TuneError as exc:
+            close()
+            click.echo(f"quadsitl tune: {exc}", err=True)
+            sys.exit(2)
     n_methods = 2 if method == "both" else 1
     total = trials * n_methods
     from quadsitl.progress import progress as progress_bar
@@ -81,8 +92,7 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
     summary = None
     try:
         with bar:
-            if resume and cfg.results_path.exists():
-                done = sum(1 for k in json.loads(cfg.results_path.read_text())["trials"] if not k["key"].startswith("ref/"))
+            if done:
                 bar.update(min(done, total))
             summary = tune.run_tune(cfg, ex, resume=resume, stop_after=stop_after, progress=progress)
     except tune._Stop:
@@ -101,15 +111,35 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
     close()
     if not no_plots:
         summary["plots"] = tune.plot_landscape(cfg, summary)
+    before, after = summary["cost_before"], summary["cost_after"]
+    best_file = f"{out_dir}/{summary['best_params_file']}"
+    no_gain = None
+    if not summary["beat_defaults"]:
+        no_gain = (f"no trial beat the defaults: best {after:.5g} against {before:.5g} ({_change(after, before)}); "
+                   f"{best_file} holds that best trial, not an improvement: keep the defaults")
     if as_json:
+        if no_gain:
+            click.echo(f"quadsitl tune: {no_gain}", err=True)
         click.echo(json.dumps(summary, indent=1, sort_keys=True))
         return
     click.echo(f"{filter_name}: cost {summary['cost_function']} over {summary['n_flights']} flight(s)")
-    click.echo(f"  before (defaults): {summary['cost_before']:.5g}")
+    click.echo(f"  before (defaults): {before:.5g}")
     for k, r in summary.get("references", {}).items():
         if k != "default":
             click.echo(f"  reference {k}: {r['cost']:.5g}  {r['params']}")
     for k, m in summary["methods"].items():
-        click.echo(f"  {k:7s}: {m['best_cost']:.5g} ({m['improvement_pct']:+.1f} % lower) after "
+        click.echo(f"  {k:7s}: {m['best_cost']:.5g} ({_change(m['best_cost'], before)}) after "
                    f"{m['evaluations']} evaluations  {m['best_params']}")
-    click.echo(f"  best params: {out_dir}/{summary['best_params_file']}; all trials: {cfg.results_path}")
+    if no_gain:
+        click.echo(f"  {no_gain}")
+        click.echo(f"  all trials: {cfg.results_path}")
+    else:
+        click.echo(f"  best params: {best_file}; all trials: {cfg.results_path}")
+
+
+def _change(cost: float, before: float) -> str:
+    """'35.8 % lower' / '35.8 % higher' than the defaults' cost, the sign in the word."""
+    if cost == before:
+        return "the same as the defaults"
+    pct = 100.0 * abs(1.0 - cost / before) if before else float("inf")
+    return f"{pct:.1f} % {'lower' if cost < before else 'higher'}"
