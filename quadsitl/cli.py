@@ -171,11 +171,11 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
     if estimator != "none":
         from protocol.transport import LinkError, UdpLink, parse_endpoint
 
+        spec = estimator if not estimator.startswith("udp:") else "udpout:" + estimator[4:]
         try:
-            ep = parse_endpoint(estimator if not estimator.startswith("udp:") else "udpout:" + estimator[4:])
-            link = UdpLink(ep)
-        except (ValueError, LinkError) as exc:
-            click.echo(f"quadsitl sim: --estimator: {exc}", err=True)
+            link = UdpLink(parse_endpoint(spec))
+        except (ValueError, LinkError) as exc:  # said in the user's words, not the rewritten ones
+            click.echo(f"quadsitl sim: --estimator: {str(exc).replace(spec, estimator)}", err=True)
             sys.exit(2)
     nmea = None
     if nmea_spec:

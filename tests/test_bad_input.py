@@ -132,3 +132,12 @@ def test_params_for_a_filter_not_running_are_reported():
     p = os.path.join(os.path.dirname(__file__), "..", "params", "broad", "best_suh.json")
     r = CliRunner().invoke(main, ["estimate", "--attitude", "dcm", "--params", p, "--gcs", "none", "--idle-exit", "0.2"])
     assert "parameters for suh, which this run does not use" in r.output, r.output
+
+
+def test_errors_quote_what_the_user_typed(tmp_path, own_tlog):
+    r = _run(["sim", "--estimator", "udp:1.2.3.4"])  # no port; was reported as 'udpout:1.2.3.4'
+    assert r.exit_code == 2 and "'udp:1.2.3.4'" in r.output and "udpout:1.2.3.4" not in r.output, r.output
+    bad = tmp_path / "offsets.toml"
+    bad.write_text("this is not toml\n")
+    r = _run(["replay", str(own_tlog), "--compass-offsets", str(bad)])
+    assert r.exit_code == 2 and "--compass-offsets" in r.output and str(bad) in r.output, r.output

@@ -182,11 +182,11 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
         click.echo(f"quadsitl estimate: --listen {listen}: the estimator listens: give udp:HOST:PORT (or "
                    "udpin:HOST:PORT), the address to bind; the simulator sends there", err=True)
         sys.exit(2)
+    spec = "udpin:" + listen[4:] if listen.startswith("udp:") else listen
     try:
-        ep = parse_endpoint("udpin:" + listen[4:] if listen.startswith("udp:") else listen)
-        link = UdpLink(ep)
-    except (ValueError, LinkError) as exc:
-        click.echo(f"quadsitl estimate: --listen: {exc}", err=True)
+        link = UdpLink(parse_endpoint(spec))
+    except (ValueError, LinkError) as exc:  # said in the user's words, not the rewritten ones
+        click.echo(f"quadsitl estimate: --listen: {str(exc).replace(spec, listen)}", err=True)
         sys.exit(2)
     tlog = None
     if tlog_path:
@@ -197,10 +197,11 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
     for spec in gcs:
         if spec == "none":
             continue
+        full = "udpin:" + spec[4:] if spec.startswith("udp:") else spec
         try:
-            gcs_links.append(UdpLink(parse_endpoint("udpin:" + spec[4:] if spec.startswith("udp:") else spec)))
+            gcs_links.append(UdpLink(parse_endpoint(full)))
         except (ValueError, LinkError) as exc:
-            click.echo(f"quadsitl estimate: --gcs: {exc}", err=True)
+            click.echo(f"quadsitl estimate: --gcs: {str(exc).replace(full, spec)}", err=True)
             sys.exit(2)
     face = None
     if gcs_links:

@@ -102,7 +102,10 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
         if compass_offsets is not None:
             from quadsitl.compass_cal import read_calibration_toml
 
-            offsets, soft = read_calibration_toml(compass_offsets)
+            try:
+                offsets, soft = read_calibration_toml(compass_offsets)
+            except (ValueError, KeyError, OSError) as exc:  # tomllib's decode error is a ValueError
+                raise ValueError(f"--compass-offsets {compass_offsets}: {exc}") from None
         if gps_accel:
             from quadsitl.estimation import params_with_gps_accel
 
