@@ -431,6 +431,12 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         notes.append(f"nothing scored: the IMU spans {span:.1f} s" + (f", all of it inside --skip {skip:g} s" if span < skip
                      else ", and no reference attitude falls inside the window") + (
                      f"; a smaller --skip (e.g. {max(0.0, math.floor(span / 4)):g}) scores the rest" if span < skip else ""))
+    own = stream.params.get("COMPASS_DEC")
+    ad = _autodec(stream, config.igrf_date) if own is not None else None
+    if ad is not None and t.size and abs(math.degrees(wrap_pi(ad[1] - own))) > 1.0 and np.any(keep & (t < ad[0])):
+        notes.append(f"until it set its home ({ad[0] - t[0]:.1f} s into the log) the autopilot turned its compass by "
+                     f"COMPASS_DEC {math.degrees(own):.2f} deg, then by its automatic declination (about "
+                     f"{math.degrees(ad[1]):.2f}): its heading before then differs from ours by that change")
     if trim is not None and any(v != 0.0 for v in trim):
         notes.append(f"board trim AHRS_TRIM_X/Y/Z {' / '.join(f'{math.degrees(v):.2f}' for v in trim)} deg "
                      "applied to our attitudes (the autopilot reports the vehicle's)")

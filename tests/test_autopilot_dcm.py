@@ -178,6 +178,8 @@ def test_our_dcm_set_up_as_ardupilots_is_closer_to_its_dcm_than_to_its_ekf_setti
     st = ap["settings"]
     assert st["declination_deg"] == 0.0 and st["autodec"][0] == pytest.approx(61.285, abs=0.05)
     assert st["autodec"][1] == pytest.approx(12.4, abs=0.2) and st["loop_hz"] == 400.0
+    # and the main comparison says that the autopilot's heading changed reference at home
+    assert any("until it set its home (49.8 s into the log)" in n for n in res.notes), res.notes
     assert res.autopilot_dcm is not None
     assert replay(_real("dronekit_la_log171.bin"), CoreConfig(attitude=("dcm",)), until_s=40.0,
                   autopilot_dcm=False).autopilot_dcm is None
