@@ -30,7 +30,8 @@ Position filters (``estimators.position_kalman``, ``.position_ardupilot``; share
   and baro rows of NaN where no sample, identical to the streaming calls in that order.
 
 Bad-input policy shared by all (docs/attitude_filters.md, "Common policies"; docs/position_and_calibration.md): a sample with a non-finite value is
-rejected whole and counted (``counters['nonfinite']``); ``dt <= 0`` or ``dt > MAX_DT_S`` raises
+rejected whole and counted (``counters['nonfinite']``), and so is one with a component beyond
+``MAX_ABS_SAMPLE`` in magnitude; ``dt <= 0`` or ``dt > MAX_DT_S`` raises
 :class:`BadTimeStep`; an accelerometer norm below ``MIN_ACCEL_NORM`` skips the accelerometer
 correction (counted as ``'freefall'``) and a magnetometer norm of zero, or below
 ``estimators.common.MAG_MIN_RATIO`` (a tenth) of the filter's reference norm, skips the
@@ -49,6 +50,13 @@ MAX_DT_S = 0.5
 MIN_ACCEL_NORM = 0.5
 """Accelerometer norm (m/s^2) below which the sample is treated as free fall."""
 
+MAX_ABS_SAMPLE = 1e9
+"""Largest magnitude of any component of a usable sample (gyro rad/s, accel m/s^2, a GPS
+acceleration m/s^2, a magnetometer reading in whatever unit it comes): no sensor reads that
+(gyros top out near 35 rad/s, high-g accelerometers near 2000 m/s^2, the earth's field is 7e-5 T,
+0.7 G, 7e4 nT, a few thousand raw counts). A larger value is a broken sample and is rejected
+like a non-finite one: squared, it would overflow (tests/test_fuzz_filters.py found 1e300)."""
+
 
 class EstimatorError(ValueError):
     """Base of the estimators' typed errors."""
@@ -66,8 +74,8 @@ def check_dt(dt: float) -> float:
 
 
 def finite_sample(*arrays) -> bool:
-    """True when every given array (``None`` skipped) is finite."""
-    return all(a is None or bool(np.all(np.isfinite(a))) for a in arrays)
+    """True when every given array (``None`` skipped) is finite and within ``MAX_ABS_SAMPLE``."""
+    return all(a is None or bool(np.all(np.abs(a) <= MAX_ABS_SAMPLE)) for a in arrays)  # NaN fails too
 
 
 MAX_GPS_DELAY_S = 2.0

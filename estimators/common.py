@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from estimators.base import MIN_ACCEL_NORM, check_dt
+from estimators.base import MAX_ABS_SAMPLE, MIN_ACCEL_NORM, check_dt
 from estimators.triad import DegenerateObservation, triad_quat
 from quadsitl.frames import GRAVITY, mag_field_ned
 
@@ -214,6 +214,13 @@ def vec3(name: str, v) -> tuple:
     if a.shape != (3,):
         raise ValueError(f"{name} must have shape (3,), got {a.shape}")
     return tuple(a.tolist())
+
+
+def usable3(v) -> bool:
+    """A sample vector the filters take: every component finite and within ``MAX_ABS_SAMPLE``
+    (the comparisons are False for NaN)."""
+    b = MAX_ABS_SAMPLE
+    return -b <= v[0] <= b and -b <= v[1] <= b and -b <= v[2] <= b
 
 
 def finite3(v) -> bool:
@@ -656,7 +663,7 @@ class StreamingAttitudeFilter:
 
     def _update_floats(self, g, a, m, dt, r) -> None:
         c = self._counters
-        if not (finite3(g) and finite3(a) and (m is None or finite3(m)) and (r is None or finite3(r))):
+        if not (usable3(g) and usable3(a) and (m is None or usable3(m)) and (r is None or usable3(r))):
             c["nonfinite"] += 1
             return
         c["updates"] += 1
@@ -890,20 +897,22 @@ RUNS_BLOCK = 256
 class RunsBlock:
     """State-independent per-sample quantities of ``batch_runs`` for samples ``k0:k1``, laid out
     (sample, component, run) so that each step reads contiguous rows. Non-finite samples are
-    zeroed and flagged in ``valid`` (the step is then undone for that run)."""
+    zeroed and flagged in ``valid`` (the step is then undone for that run), as are samples beyond
+    ``MAX_ABS_SAMPLE`` (the streaming filters' ``usable3``)."""
 
     def __init__(self, G, A, M, AR, k0: int, k1: int):
         g = G[:, k0:k1].transpose(1, 2, 0)
         a = A[:, k0:k1].transpose(1, 2, 0)
-        valid = np.isfinite(g).all(1) & np.isfinite(a).all(1)
-        if M is not None:
-            m = M[:, k0:k1].transpose(1, 2, 0)
-            m_absent = np.isnan(m).all(1)
-            valid &= m_absent | np.isfinite(m).all(1)
-        if AR is not None:
-            ar = AR[:, k0:k1].transpose(1, 2, 0)
-            ar_absent = np.isnan(ar).all(1)
-            valid &= ar_absent | np.isfinite(ar).all(1)
+        with np.errstate(invalid="ignore"):
+            valid = (np.abs(g) <= MAX_ABS_SAMPLE).all(1) & (np.abs(a) <= MAX_ABS_SAMPLE).all(1)
+            if M is not None:
+                m = M[:, k0:k1].transpose(1, 2, 0)
+                m_absent = np.isnan(m).all(1)
+                valid &= m_absent | (np.abs(m) <= MAX_ABS_SAMPLE).all(1)
+            if AR is not None:
+                ar = AR[:, k0:k1].transpose(1, 2, 0)
+                ar_absent = np.isnan(ar).all(1)
+                valid &= ar_absent | (np.abs(ar) <= MAX_ABS_SAMPLE).all(1)
         self.valid = valid
         self.all_valid = valid.all(1).tolist()
         v3 = valid[:, None, :]

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay  # noqa: F401
+from estimators.base import MAX_ABS_SAMPLE, MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay  # noqa: F401
 from estimators.common import ALIGN_MAG_WAIT_S, AveragedGpsGravity, HeadingAge, StaticMonitor
 from estimators.common import heading_turn, initial_alignment
 from estimators.common import mag_floor, norm3, quat_to_rows, release_direction
@@ -359,10 +359,12 @@ def _vec3(name: str, v) -> list:
 
 
 def _finite(*vals) -> bool:
+    """Every given vector (None skipped) finite and within ``MAX_ABS_SAMPLE`` (estimators.base)."""
+    b = MAX_ABS_SAMPLE
     for v in vals:
         if v is not None:
             for c in v:
-                if not math.isfinite(c):
+                if not -b <= c <= b:  # False for NaN too
                     return False
     return True
 

@@ -568,49 +568,59 @@ class SuhFilter(HeadingAge):
                 self._heading_known = True
                 self.counters["heading_late"] += 1
 
-        omega = (g - self._bg).tolist()
-        self._q, self._P = predict(
-            self._q, self._P, omega, dt, self._q_att, p.gyro_bias_walk_var, p.accel_bias_walk_var
-        )
-        self._at_rest = False
-        if p.static_reconverge:
-            st = self._static.step(omega, a, dt, self._q)
-            self._at_rest = st == StaticMonitor.RECOVERING or st == StaticMonitor.KNOCKED
-            if st >= StaticMonitor.KNOCKED:
-                self.counters["static_checks"] += 1
-                if st == StaticMonitor.KNOCKED:
-                    self._reconverge()
+        q0, bg0, ba0 = self._q, self._bg, self._ba  # the step's start, should it have to be undone
+        try:
+            omega = (g - self._bg).tolist()
+            self._q, self._P = predict(
+                self._q, self._P, omega, dt, self._q_att, p.gyro_bias_walk_var, p.accel_bias_walk_var
+            )
+            self._at_rest = False
+            if p.static_reconverge:
+                st = self._static.step(omega, a, dt, self._q)
+                self._at_rest = st == StaticMonitor.RECOVERING or st == StaticMonitor.KNOCKED
+                if st >= StaticMonitor.KNOCKED:
+                    self.counters["static_checks"] += 1
+                    if st == StaticMonitor.KNOCKED:
+                        self._reconverge()
 
-        gps = self._gps
-        if p.use_gps_accel and p.gps_accel_average and gps.active(r, dt):
-            # (with the predicted q: one gyro step from the other filters' choice, far below
-            # what a 1 s average resolves)
-            d = gps.step(self._q, omega, a if a_norm >= MIN_ACCEL_NORM else None, dt, r)
-            if a_norm < MIN_ACCEL_NORM:
+            gps = self._gps
+            if p.use_gps_accel and p.gps_accel_average and gps.active(r, dt):
+                # (with the predicted q: one gyro step from the other filters' choice, far below
+                # what a 1 s average resolves)
+                d = gps.step(self._q, omega, a if a_norm >= MIN_ACCEL_NORM else None, dt, r)
+                if a_norm < MIN_ACCEL_NORM:
+                    self.counters["freefall"] += 1
+                elif d is None:
+                    self._fuse_accel(a, self._ref_n)
+                else:
+                    # the implied gravity direction as a reading, plus the bias estimate: the innovation
+                    # is the tilt error alone
+                    y = np.array([-GRAVITY * d[0], -GRAVITY * d[1], -GRAVITY * d[2]]) + self._ba
+                    self._fuse_accel(y, self._ref_n, True)
+            elif a_norm >= MIN_ACCEL_NORM:
+                if gps.age_s != math.inf:
+                    gps.reset()
+                ref_n = (r + self._ref_n) if use_ref else self._ref_n
+                self._fuse_accel(a, ref_n, use_ref)
+            else:
                 self.counters["freefall"] += 1
-            elif d is None:
-                self._fuse_accel(a, self._ref_n)
-            else:
-                # the implied gravity direction as a reading, plus the bias estimate: the innovation
-                # is the tilt error alone
-                y = np.array([-GRAVITY * d[0], -GRAVITY * d[1], -GRAVITY * d[2]]) + self._ba
-                self._fuse_accel(y, self._ref_n, True)
-        elif a_norm >= MIN_ACCEL_NORM:
-            if gps.age_s != math.inf:
-                gps.reset()
-            ref_n = (r + self._ref_n) if use_ref else self._ref_n
-            self._fuse_accel(a, ref_n, use_ref)
-        else:
-            self.counters["freefall"] += 1
 
-        if m is not None:
-            if m_norm == 0.0:
-                self.counters["mag_zero"] += 1
-            else:
-                self._fuse_mag(m / m_norm)
+            if m is not None:
+                if m_norm == 0.0:
+                    self.counters["mag_zero"] += 1
+                else:
+                    self._fuse_mag(m / m_norm)
+        except np.linalg.LinAlgError:
+            # a covariance the step made singular: only a sensor value far outside any physical
+            # range does it (a 1e30 rad/s gyro sample, found by tests/test_fuzz_filters.py);
+            # the step is undone and the covariance started afresh, as the guard below does
+            self._q, self._bg, self._ba = q0, bg0, ba0
+            self._P = self._P0.copy()
+            self.counters["covariance_reset"] += 1
+            return self._q.copy()
 
         if not (np.all(np.isfinite(self._P)) and np.all(np.isfinite(self._q))):
-            # unreachable with finite inputs and positive noise; kept as the last guard of
+            # unreachable with finite inputs of physical size and positive noise; the last guard of
             # "the state never becomes non-finite"
             self.counters["covariance_reset"] += 1
             self._P = self._P0.copy()

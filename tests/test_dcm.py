@@ -376,6 +376,7 @@ def _messy_inputs(rng, n=1500):
     ref = a_n.copy()
     ref[np.arange(n) % 50 != 0] = np.nan
     g[100, 0] = np.nan
+    g[150, 1] = 1e30  # beyond MAX_ABS_SAMPLE: a broken sample, rejected like a non-finite one
     a[200, 2] = np.inf
     a[400:420] = 0.1  # free fall
     m[62] = 0.0  # zero field
@@ -398,8 +399,8 @@ def test_batch_is_identical_to_streaming(with_q0):
         qs[k] = f.q_nb
     assert np.array_equal(qb, qs)
     c = f.counters
-    assert c["nonfinite"] == 3 and c["freefall"] == 20 and c["mag_zero"] == 1
-    assert c["updates"] == len(dt) - 3
+    assert c["nonfinite"] == 4 and c["freefall"] == 20 and c["mag_zero"] == 1
+    assert c["updates"] == len(dt) - 4
 
 
 def test_batch_runs_matches_streaming():
