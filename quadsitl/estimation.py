@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimators import dcm, ferrarese, madgwick, suh
-from estimators.common import heading_turn, yaw_turned
+from estimators.common import heading_turn, usable3, yaw_turned
 from estimators.calibration import CrassidisMagCalibrator, ImuRestCalibrator, MagOffsetLearner, known_norm_start, linear_start
 from estimators.base import MAX_DT_S
 from estimators.position import earth_accel
@@ -316,6 +316,7 @@ class EstimatorCore:
         self._t0 = None
         self._rest_done = False
         self.counters["resets"] += 1
+        self._omega_b = np.zeros(3)  # the primary's body rate, held over a broken gyro sample
         self.last_fix: GpsFix | None = None
         self._others_pending = None
 
@@ -608,7 +609,8 @@ class EstimatorCore:
         _feed(f, inputs)
         q = _yaw_rotate(self.declination_rad, f.q_nb)
         pf = self.position
-        if not np.all(np.isfinite(imu.accel_b)):
+        gyro_ok = usable3(imu.gyro_b)
+        if not (gyro_ok and usable3(imu.accel_b)):
             self.counters["nonfinite_imu"] += 1
         # a non-finite acceleration too: the position filter holds its last valid one (counted)
         # and its clock keeps the frame's time, as estimators' batch functions do
@@ -617,7 +619,9 @@ class EstimatorCore:
             pf.fuse_gps(gps)
         if baro is not None:
             pf.fuse_baro(baro)
-        omega = np.asarray(imu.gyro_b, dtype=float) - self.gyro_bias_b(primary)
+        if gyro_ok:  # a broken gyro sample (rejected by the filters): the last rate holds
+            self._omega_b = np.asarray(imu.gyro_b, dtype=float) - self.gyro_bias_b(primary)
+        omega = self._omega_b.copy()
         out = CoreOutput(
             t_s=t,
             attitude={primary: q},
