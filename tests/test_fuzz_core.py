@@ -51,7 +51,7 @@ def _check(out, where):
 
 
 @pytest.mark.parametrize("name", sorted(CONFIGS))
-@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=20, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(stream=st.lists(frame, min_size=10, max_size=400), seed=st.integers(0, 2**32 - 1))
 def test_no_stream_of_broken_frames_breaks_the_core(name, stream, seed):
     rng = np.random.default_rng(seed)

@@ -4,7 +4,9 @@ zero or tiny accelerometer or magnetometer, a non-finite GPS acceleration, bad t
 through every attitude filter, and after every call the state must be finite with a unit
 quaternion, every non-finite sample must be rejected and counted, and a bad dt must raise
 BadTimeStep and leave the state as it was. The per-filter tests (test_dcm.py and the others)
-check each case by hand; this one looks for the combinations nobody wrote down."""
+check each case by hand; this one looks for the combinations nobody wrote down. The examples are
+derandomized (the same every run: a suite must not fail by chance); to hunt, run it locally with
+a larger ``max_examples`` (3000 per filter found nothing more in session 10)."""
 
 from __future__ import annotations
 
@@ -65,7 +67,7 @@ def _assert_sane(f, where):
 
 
 @pytest.mark.parametrize("name", sorted(FILTERS))
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(stream=st.lists(sample, min_size=5, max_size=300), seed=st.integers(0, 2**32 - 1))
 def test_no_stream_of_bad_samples_breaks_a_filter(name, stream, seed):
     rng = np.random.default_rng(seed)

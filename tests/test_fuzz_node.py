@@ -56,7 +56,7 @@ def _finite_answer(msgs):
             assert all(math.isfinite(x) for x in flat), (t, d)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(stream=st.lists(frame, min_size=5, max_size=120), seed=st.integers(0, 2**32 - 1))
 def test_what_a_sender_can_put_on_the_wire_never_breaks_the_node(stream, seed):
     rng = np.random.default_rng(seed)
