@@ -479,57 +479,62 @@ def _read_dataflash(path: str) -> SensorStream:
             if m is None:
                 break
             stats.packets += 1
-            t = m.get_type()
-            names = m.get_fieldnames()
-            if "I" in names and m.I != 0:
-                continue  # only the first instance of each sensor
-            if t == "MSG":
-                if not vehicle and re.match(r"(Ardu|APM)", str(m.Message)):
-                    vehicle = str(m.Message)
-                continue
-            if t == "PARM":
-                _param(params, m.Name, m.Value)
-                continue
-            if t == "EV":
-                if home_s is None and m.Id == DF_EV_SET_HOME:
-                    home_s = _df_time_s(m) if ("TimeUS" in names or "TimeMS" in names) else t_last
-                continue
-            t_s = _df_time_s(m)
-            if t != "GPS" or "T" in names:  # 3.x GPS without T is stamped with GPS time, not boot time
-                t_last = t_s
-            if t == "IMU":
-                events.append(LogEvent(t_s, "imu", ImuSample(
-                    t_s=t_s, gyro_b=_finite_vec(m.GyrX, m.GyrY, m.GyrZ), accel_b=_finite_vec(m.AccX, m.AccY, m.AccZ),
-                )))
-            elif t == "MAG":
-                # MagX.. = the field after the offsets OfsX.. were added (AP_Compass), milligauss
-                b = _finite_vec(m.MagX, m.MagY, m.MagZ)
-                healthy = getattr(m, "Health", 1)
-                if not np.any(b != 0.0) or not healthy:
-                    counts["MAG(empty)"] = counts.get("MAG(empty)", 0) + 1
+            try:
+                t = m.get_type()
+                names = m.get_fieldnames()
+                if "I" in names and m.I != 0:
+                    continue  # only the first instance of each sensor
+                if t == "MSG":
+                    if not vehicle and re.match(r"(Ardu|APM)", str(m.Message)):
+                        vehicle = str(m.Message)
                     continue
-                events.append(LogEvent(t_s, "mag", MagSample(t_s=t_s, mag_b=b * 1e-7)))
-            elif t == "BARO":
-                events.append(LogEvent(t_s, "baro", BaroSample(
-                    t_s=t_s, pressure_pa=float(m.Press), temperature_k=units.celsius_to_kelvin(float(m.Temp)),
-                    pressure_alt_m=float(m.Alt),
-                )))
-            elif t == "GPS":
-                lat, lon = float(m.Lat), float(m.Lng)
-                if abs(lat) > 90.0:  # a format that left degE7 unscaled
-                    lat, lon = lat * 1e-7, lon * 1e-7
-                vz = float(m.VZ) if "VZ" in names else float("nan")
-                hdop = float(m.HDop)
-                fix = _gps_fix(t_s, m.Status, lat, lon, float(m.Alt), float(m.Spd), float(m.GCrs), vz, hdop,
-                               m.NSats, hdop)
-                if utc_date is None and fix.fix_type >= 3:
-                    utc_date = _gps_utc(m)
-                events.append(LogEvent(t_s, "gps", fix))
-            elif t == "ATT":
-                events.append(LogEvent(t_s, "reference", np.radians(_finite_vec(m.Roll, m.Pitch, m.Yaw))))
-            elif t == "AHR2":
-                events.append(LogEvent(t_s, "reference2", np.radians(_finite_vec(m.Roll, m.Pitch, m.Yaw))))
-            counts[t] = counts.get(t, 0) + 1
+                if t == "PARM":
+                    _param(params, m.Name, m.Value)
+                    continue
+                if t == "EV":
+                    if home_s is None and m.Id == DF_EV_SET_HOME:
+                        home_s = _df_time_s(m) if ("TimeUS" in names or "TimeMS" in names) else t_last
+                    continue
+                t_s = _df_time_s(m)
+                if t != "GPS" or "T" in names:  # 3.x GPS without T is stamped with GPS time, not boot time
+                    t_last = t_s
+                if t == "IMU":
+                    events.append(LogEvent(t_s, "imu", ImuSample(
+                        t_s=t_s, gyro_b=_finite_vec(m.GyrX, m.GyrY, m.GyrZ), accel_b=_finite_vec(m.AccX, m.AccY, m.AccZ),
+                    )))
+                elif t == "MAG":
+                    # MagX.. = the field after the offsets OfsX.. were added (AP_Compass), milligauss
+                    b = _finite_vec(m.MagX, m.MagY, m.MagZ)
+                    healthy = getattr(m, "Health", 1)
+                    if not np.any(b != 0.0) or not healthy:
+                        counts["MAG(empty)"] = counts.get("MAG(empty)", 0) + 1
+                        continue
+                    events.append(LogEvent(t_s, "mag", MagSample(t_s=t_s, mag_b=b * 1e-7)))
+                elif t == "BARO":
+                    events.append(LogEvent(t_s, "baro", BaroSample(
+                        t_s=t_s, pressure_pa=float(m.Press), temperature_k=units.celsius_to_kelvin(float(m.Temp)),
+                        pressure_alt_m=float(m.Alt),
+                    )))
+                elif t == "GPS":
+                    lat, lon = float(m.Lat), float(m.Lng)
+                    if abs(lat) > 90.0:  # a format that left degE7 unscaled
+                        lat, lon = lat * 1e-7, lon * 1e-7
+                    vz = float(m.VZ) if "VZ" in names else float("nan")
+                    hdop = float(m.HDop)
+                    fix = _gps_fix(t_s, m.Status, lat, lon, float(m.Alt), float(m.Spd), float(m.GCrs), vz, hdop,
+                                   m.NSats, hdop)
+                    if utc_date is None and fix.fix_type >= 3:
+                        utc_date = _gps_utc(m)
+                    events.append(LogEvent(t_s, "gps", fix))
+                elif t == "ATT":
+                    events.append(LogEvent(t_s, "reference", np.radians(_finite_vec(m.Roll, m.Pitch, m.Yaw))))
+                elif t == "AHR2":
+                    events.append(LogEvent(t_s, "reference2", np.radians(_finite_vec(m.Roll, m.Pitch, m.Yaw))))
+                counts[t] = counts.get(t, 0) + 1
+            except (AttributeError, KeyError, TypeError, ValueError, IndexError):
+                # a message whose format (FMT) the damage changed: without the fields we read
+                stats.skipped_packets += 1
+                counts["bad_format"] = counts.get("bad_format", 0) + 1
         stats.skipped_bytes = max(0, int(getattr(reader, "data_len", 0)) - int(getattr(reader, "offset", 0)))
     text = captured.getvalue()
     skipped_runs = _SKIPPED.findall(text)

@@ -141,3 +141,21 @@ def test_errors_quote_what_the_user_typed(tmp_path, own_tlog):
     bad.write_text("this is not toml\n")
     r = _run(["replay", str(own_tlog), "--compass-offsets", str(bad)])
     assert r.exit_code == 2 and "--compass-offsets" in r.output and str(bad) in r.output, r.output
+
+
+def test_a_dataflash_format_the_damage_changed_is_skipped_and_counted(tmp_path):
+    # found by flipping bytes in real logs: a damaged FMT record gave GPS messages without the
+    # HDop column, and DFReader's AttributeError escaped the reader; now such messages are
+    # skipped and counted, and the rest of the log is read
+    src = "/work/shared/data/logs/erle_pxf_Loiter_RTL.bin"
+    if not os.path.exists(src):
+        pytest.skip(f"{src} absent (real logs live in /work/shared/data/logs)")
+    data = open(src, "rb").read()
+    i = data.index(b"Status,TimeMS,Week,NSats,HDop")  # the GPS FMT record's column names
+    p = tmp_path / "fmt.bin"
+    p.write_bytes(data[:i] + data[i:].replace(b"HDop", b"HXop", 1))
+    good, bad = open_log(src), open_log(p)
+    n_gps = len(good.of_kind("gps"))
+    assert n_gps > 100 and not bad.of_kind("gps")
+    assert bad.stats.counts["bad_format"] == n_gps
+    assert len(bad.of_kind("imu")) == len(good.of_kind("imu"))
