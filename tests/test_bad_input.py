@@ -159,3 +159,25 @@ def test_a_dataflash_format_the_damage_changed_is_skipped_and_counted(tmp_path):
     assert n_gps > 100 and not bad.of_kind("gps")
     assert bad.stats.counts["bad_format"] == n_gps
     assert len(bad.of_kind("imu")) == len(good.of_kind("imu"))
+
+
+def test_an_interrupted_report_keeps_the_seeds_it_finished(monkeypatch):
+    # Ctrl-C in a 12-minute report used to lose every flight ("Aborted!"); now the flights go
+    # seed by seed and the tables of the seeds whose scenarios all finished are printed, said so,
+    # with exit status 130
+    import quadsitl.commands.report as rep
+
+    real, calls = rep.fly_one, []
+
+    def fly_then_stop(task):
+        calls.append(task)
+        if len(calls) == 3:  # seed 1's two scenarios done, seed 2's first one interrupted
+            raise KeyboardInterrupt
+        return real(task)
+
+    monkeypatch.setattr(rep, "fly_one", fly_then_stop)
+    r = CliRunner().invoke(main, ["report", "--seeds", "2", "--duration", "15", "--workers", "1", "--no-plots",
+                                  "--json", "--no-compass-cal", "--gyro-cal", "0"])
+    assert r.exit_code == 130, r.output
+    doc = json.loads(r.output[r.output.index("{"):])
+    assert doc["interrupted"] == {"seeds_asked": 2, "seeds_done": [1]} and doc["seeds"] == 1

@@ -461,24 +461,42 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
             click.echo(f"quadsitl report: --out {out_dir}: {exc.strerror or exc}", err=True)
             sys.exit(2)
     tasks = [(sc, s, duration, s == 1 and not no_plots, compass_cal, gyro_cal_s, base)
-             for sc in SCENARIOS for s in range(1, seeds + 1)]
+             for s in range(1, seeds + 1) for sc in SCENARIOS]  # seed by seed: an interrupted run keeps whole seeds
     results = []
     from quadsitl.progress import progress
 
+    interrupted = False
     with progress(len(tasks), "flights") as bar:
-        if workers == 1:
-            for t in tasks:
-                results.append(fly_one(t))
-                bar.update(1)
-        else:
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                futs = [pool.submit(fly_one, t) for t in tasks]
-                for fu in as_completed(futs):
-                    results.append(fu.result())
+        try:
+            if workers == 1:
+                for t in tasks:
+                    results.append(fly_one(t))
                     bar.update(1)
+            else:
+                from concurrent.futures import ProcessPoolExecutor, as_completed
+
+                pool = ProcessPoolExecutor(max_workers=workers)
+                try:
+                    futs = [pool.submit(fly_one, t) for t in tasks]
+                    for fu in as_completed(futs):
+                        results.append(fu.result())
+                        bar.update(1)
+                finally:
+                    pool.shutdown(wait=False, cancel_futures=True)
+        except KeyboardInterrupt:
+            interrupted = True
+    if interrupted:
+        # Ctrl-C: the tables of the seeds whose flights all finished (every scenario), said so
+        done = {s for s in range(1, seeds + 1)
+                if all(any(r["scenario"] == sc and r["seed"] == s for r in results) for sc in SCENARIOS)}
+        results = [r for r in results if r["seed"] in done]
+        click.echo(f"\nquadsitl report: interrupted after {len(done)} of {seeds} seeds' flights"
+                   + ("; nothing to report" if not done else "; the tables below are over those seeds"), err=True)
+        if not done:
+            sys.exit(130)
     summary = summarize(results, duration if duration is not None else 250.0)
+    if interrupted:
+        summary["interrupted"] = {"seeds_done": sorted(done), "seeds_asked": seeds}
     summary["gyro_cal_s"] = gyro_cal_s
     summary["filter_params"] = _params_doc(tuning, params_files, base)
     plot_data = {r["scenario"]: r["plot"] for r in results if "plot" in r}
@@ -495,6 +513,8 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
         keys += tuple(k + "_se" for k in keys[:4])  # standard errors of the seed means (None: 1 seed)
         doc = {k: summary[k] for k in keys if k in summary}
         doc["targets"] = [{"met": ok, "what": line} for ok, line in _targets(summary)]
+        if interrupted:
+            doc["interrupted"] = summary["interrupted"]
         doc["thesis"] = {"attitude_rmse_deg": THESIS_ATT, "suh_table_3_1": THESIS_SUH,
                          "position_rmse_m": {"thesis": THESIS_POS}, "kalman_vs_gps_target": KALMAN_VS_GPS}
         click.echo(json.dumps(doc, indent=2, sort_keys=True))
@@ -503,3 +523,5 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
         for p in written:
             click.echo(f"figure: {p}")
     sys.stdout.flush()
+    if interrupted:
+        sys.exit(130)
