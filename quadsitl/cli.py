@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -70,6 +71,31 @@ def check_output_file(path: str | None, option: str, prog: str) -> None:
     if why is not None:
         click.echo(f"quadsitl {prog}: {option} {path}: {why}", err=True)
         sys.exit(2)
+
+
+@contextlib.contextmanager
+def stop_on_sigint(node, hits: list):
+    """While inside: Ctrl-C asks ``node`` (a SimNode) to stop after the frame in hand (a flag,
+    checked every frame, so it cannot be lost inside a library call that swallows
+    KeyboardInterrupt: pymavlink has bare excepts) and appends to ``hits``; a second Ctrl-C
+    interrupts at once. Outside the main thread it does nothing."""
+    import signal
+    import threading
+
+    def _on_sigint(signum, frame):
+        hits.append(signum)
+        if len(hits) > 1:
+            raise KeyboardInterrupt
+        node.stop()
+
+    old = None
+    if threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGINT, _on_sigint)
+    try:
+        yield
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGINT, old)
 
 
 def _load_scenario(name: str, duration: float | None, seed: int | None):
@@ -204,25 +230,10 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
         click.echo(f"quadsitl sim: {exc}", err=True)
         sys.exit(2)
     interrupted = False
-    # Ctrl-C asks the node to stop after the frame in hand (a flag, checked every frame), so it
-    # cannot be lost inside a library call that swallows KeyboardInterrupt (pymavlink has bare
-    # excepts); a second Ctrl-C interrupts at once.
     hits = []
-
-    def _on_sigint(signum, frame):
-        hits.append(signum)
-        if len(hits) > 1:
-            raise KeyboardInterrupt
-        node.stop()
-
-    import signal
-    import threading
-
-    old_handler = None
-    if threading.current_thread() is threading.main_thread():
-        old_handler = signal.signal(signal.SIGINT, _on_sigint)
     try:
-        stats = node.run()
+        with stop_on_sigint(node, hits):
+            stats = node.run()
     except LockstepTimeout as exc:
         click.echo(f"\nquadsitl sim: {exc}", err=True)
         sys.exit(1)
@@ -230,8 +241,6 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
         interrupted = True
         stats = node.stats
     finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGINT, old_handler)
         if tlog is not None:
             tlog.close()
         if link is not None:

@@ -181,3 +181,23 @@ def test_an_interrupted_report_keeps_the_seeds_it_finished(monkeypatch):
     assert r.exit_code == 130, r.output
     doc = json.loads(r.output[r.output.index("{"):])
     assert doc["interrupted"] == {"seeds_asked": 2, "seeds_done": [1]} and doc["seeds"] == 1
+
+
+def test_an_interrupted_flight_is_scored_as_far_as_it_flew(tmp_path):
+    # Ctrl-C in `fly` used to print "Aborted!" and nothing else; now the flight stops after the
+    # frame in hand and is scored as far as it flew, with its tlog, exit status 130
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    tlog = tmp_path / "f.tlog"
+    proc = subprocess.Popen([sys.executable, "-m", "quadsitl.cli", "fly", "--json", "--quiet", "--tlog", str(tlog)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(6.0)  # past the estimator's start-up and the take-off (12.4 s simulated at ~6x)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    doc = json.loads(out)
+    # (how far it got depends on the machine's speed: only that it stopped early is asserted)
+    assert doc["interrupted"] and doc["sim_time_s"] < 250 and "interrupted at" in doc["note"] and tlog.exists()

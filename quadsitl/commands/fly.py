@@ -14,7 +14,8 @@ import click
 import numpy as np
 
 from quadsitl.commands.estimate import build_core_config, core_options
-from quadsitl.cli import DURATION, SCENARIO_HELP, SEED, Speed, _load_scenario, _progress_printer, check_output_file
+from quadsitl.cli import (DURATION, SCENARIO_HELP, SEED, Speed, _load_scenario, _progress_printer, check_output_file,
+                          stop_on_sigint)
 
 
 def free_udp_port() -> int:
@@ -139,11 +140,13 @@ def fly_once(sc, attitude, position, declination, gps_accel, control_source, spe
     saved = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     apply_placement(placement, proc.pid)
     link = UdpLink(f"udpout:127.0.0.1:{port}")
+    hits = []  # Ctrl-C: the flight stops after the frame in hand and is scored as far as it got
     try:
         sim = Simulation(sc)
         node = SimNode(sim, link=link, tlog=tlog, lockstep=True, speed=speed, wait_s=wait_s,
                        control_source=control_source, record_answers=True, progress=progress, nmea=nmea)
-        stats = node.run()
+        with stop_on_sigint(node, hits):
+            stats = node.run()
     finally:
         link.close()
         if tlog is not None:
@@ -153,7 +156,7 @@ def fly_once(sc, attitude, position, declination, gps_accel, control_source, spe
             nmea.close()
         if saved is not None:
             os.sched_setaffinity(0, saved)
-    return sim, node, stats
+    return sim, node, stats, bool(hits)
 
 
 def format_table(m: dict, title: str) -> str:
@@ -224,7 +227,7 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
     try:
         for i, order in enumerate(runs):
             progress = _progress_printer(sc.duration_s, not quiet and not as_json)
-            sim, node, stats = fly_once(sc, ",".join(order), position, declination, gps_accel, control_source,
+            sim, node, stats, interrupted = fly_once(sc, ",".join(order), position, declination, gps_accel, control_source,
                                         speed, tlog_path if i == 0 else None, progress, placement=placement, gcs=gcs,
                                         gps_source=gps_source, params_files=params_files, tuning=tuning,
                                         gyro_cal_s=gyro_cal_s, compass_offsets=compass_offsets,
@@ -236,6 +239,12 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
             results.append(m)
             if progress is not None:
                 click.echo("", err=True)
+            if interrupted:
+                m["interrupted"] = True
+                m["note"] = ((m.get("note", "") + "; ") if m.get("note") else "") + (
+                    f"interrupted at {sim.t_s:.1f} s of {sc.duration_s:g}: scored as far as it flew"
+                    + (f", {tlog_path} holds those frames" if tlog_path and i == 0 else ""))
+                break
     except LockstepTimeout as exc:
         click.echo(f"quadsitl fly: {exc}", err=True)
         sys.exit(1)
@@ -247,9 +256,13 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
         main["tracking_rmse_m_by_primary"] = {r["primary"]: r["tracking_rmse_m"] for r in results}
     if as_json:
         click.echo(json.dumps(main, indent=2))
+        if any(r.get("interrupted") for r in results):
+            sys.exit(130)
         return
     click.echo(format_table(main, f"{sc.name}: controller on {control_source}, primary {names[0]}, "
                                   f"position {position}" + (f", tlog {tlog_path}" if tlog_path else "")))
     if each_primary:
         click.echo("  tracking RMSE by primary filter (m): " + ", ".join(
             f"{k} {v:.3f}" for k, v in main["tracking_rmse_m_by_primary"].items()))
+    if any(r.get("interrupted") for r in results):
+        sys.exit(130)
