@@ -361,6 +361,12 @@ _FTP_HEADER = struct.Struct("<HBBBBBBI")  # seq, session, opcode, size, req_opco
 FTP_PAYLOAD_LEN = 251
 
 
+def _msg_id(param: float) -> int:
+    """A command's message-id parameter (a float on the wire) as an int; -1 (no message) for a
+    non-finite one (tests/test_fuzz_gcs.py: NaN and infinity raised out of the face)."""
+    return int(param) if math.isfinite(param) else -1
+
+
 def ftp_header(payload) -> tuple:
     """(seq, session, opcode, size, req_opcode, burst_complete, offset) of an FTP payload."""
     seq, session, opcode, size, req_opcode, burst, _pad, offset = _FTP_HEADER.unpack(bytes(payload[:12]))
@@ -615,7 +621,7 @@ class VehicleFace:
         self.stats.commands += 1
         cmd = msg.command
         if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            name = _MSG_NAME.get(int(msg.param1))
+            name = _MSG_NAME.get(_msg_id(msg.param1))
             interval_us = msg.param2
             if name is None or not math.isfinite(interval_us):
                 return [self._ack(msg, M.MAV_RESULT_DENIED)]
@@ -628,7 +634,7 @@ class VehicleFace:
             self.set_rate(name, rate)
             return [self._ack(msg, M.MAV_RESULT_ACCEPTED)]
         if cmd == M.MAV_CMD_GET_MESSAGE_INTERVAL:
-            name = _MSG_NAME.get(int(msg.param1))
+            name = _MSG_NAME.get(_msg_id(msg.param1))
             if name is None:
                 return [self._ack(msg, M.MAV_RESULT_DENIED)]
             iv = self._streams[name].interval_s
@@ -642,7 +648,7 @@ class VehicleFace:
         if cmd == M.MAV_CMD_GET_HOME_POSITION:
             return self._answer_with(msg, "HOME_POSITION")
         if cmd == M.MAV_CMD_REQUEST_MESSAGE:
-            msg_id = int(msg.param1) if math.isfinite(msg.param1) else -1
+            msg_id = _msg_id(msg.param1)
             if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 return [self._ack(msg, M.MAV_RESULT_ACCEPTED), self._out(self.autopilot_version())]
             if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:

@@ -17,8 +17,9 @@ from protocol.mavlink import Decoder, encode, make_mav
 from quadsitl.estimation import CoreConfig, EstimatorCore
 from quadsitl.nodes.estimate_node import EstimateNode
 
-F32 = st.one_of(st.floats(width=32, allow_nan=True, allow_infinity=True),
-                st.sampled_from([0.0, -0.0, 9.81, -9.81, 1e-45, 3.4e38]))
+# the special values first: hypothesis draws NaN from floats() only rarely
+F32 = st.one_of(st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 9.81, -9.81, 1e-45, 3.4e38]),
+                st.floats(width=32, allow_nan=True, allow_infinity=True))
 IMU_MAG_BARO_BITS = 0x1FFF  # accel, gyro, mag, abs pressure, diff pressure, pressure alt, temperature
 
 
