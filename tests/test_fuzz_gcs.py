@@ -79,3 +79,39 @@ def test_no_request_breaks_the_face(reqs):
         # send a bounded number of packets per second
         assert sent <= max(1, int(dt / 0.02) + 1) * 60, (i, m.get_type(), sent)
     assert rx.stats.bad_crc == 0 and rx.stats.bad_data == 0
+
+
+def test_a_message_the_face_cannot_handle_does_not_stop_the_estimator(capsys):
+    # the bridge's safety net for faults of ours the fuzz has not found: the message is dropped,
+    # counted and said once per type on stderr; the frames go on being answered
+    from quadsitl.estimation import CoreConfig, EstimatorCore
+    from quadsitl.nodes.estimate_node import EstimateNode
+    from quadsitl.nodes.gcs_bridge import GcsBridge
+    from quadsitl.nodes.sim_node import SimNode
+    from sitl.scenario import load_scenario
+    from sitl.simulation import Simulation
+
+    gcs = Gcs()
+    hb = gcs.msg(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+
+    class Link:  # two heartbeats waiting on every poll
+        def recv_messages(self, timeout_s):
+            self.n = getattr(self, "n", 0) + 1
+            return [hb, hb] if self.n % 2 else []
+
+        def send(self, data):
+            pass
+
+    bridge = GcsBridge([Link()])
+    node = EstimateNode(EstimatorCore(CoreConfig(attitude=("dcm",), declination_deg=2.5)), None, face=bridge)
+    bridge._ensure_face(node).handle = lambda m, now: 1 / 0  # a fault in the face
+    sim = Simulation(load_scenario("hover").replace(duration_s=0.2))
+    sn = SimNode(sim)
+    answered = 0
+    for _ in range(5):
+        answered += node.answer(sn._encode_frame(sim.sense())[0]) is not None
+        bridge.after_frame(node)
+        sim.advance(None)
+    assert answered == 5 and bridge.handler_errors == {"HEARTBEAT": 10}  # two a frame, all dropped
+    err = capsys.readouterr().err
+    assert err.count("could not be handled") == 1 and "ZeroDivisionError" in err

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 
 import numpy as np
@@ -101,6 +102,7 @@ class GcsBridge:
         self.pending = []
         self.applied = 0
         self.refused = 0
+        self.handler_errors: dict = {}  # message type -> messages the face raised on (see _handler_failed)
 
     def _ensure_face(self, node):
         if self.face is None:
@@ -170,7 +172,11 @@ class GcsBridge:
                 for m in msgs:
                     if tlog is not None:
                         tlog.write(t_us, m.get_msgbuf())
-                    for pkt in face.handle(m, now):
+                    try:
+                        answer = face.handle(m, now)
+                    except Exception as exc:  # noqa: BLE001 - a ground station's message never stops the estimator
+                        answer = self._handler_failed(m, exc)
+                    for pkt in answer:
                         link.send(pkt)
                         if tlog is not None:
                             tlog.write(t_us, pkt)
@@ -182,6 +188,17 @@ class GcsBridge:
             if tlog is not None:
                 for pkt in packets:
                     tlog.write(t_us, pkt)
+
+    def _handler_failed(self, msg, exc) -> list:
+        """A message the face could not handle (a fault of ours, not the sender's): counted in
+        ``handler_errors``, said once per message type on stderr, and dropped, so that the
+        estimation and the lock-step go on (tests/test_fuzz_gcs.py is what should find these)."""
+        name = msg.get_type()
+        self.handler_errors[name] = self.handler_errors.get(name, 0) + 1
+        if self.handler_errors[name] == 1:
+            print(f"quadsitl estimate: a ground-station {name} could not be handled ({type(exc).__name__}: {exc}); "
+                  "ignored (reported once per message type)", file=sys.stderr)
+        return []
 
     def after_frame(self, node) -> None:
         self._exchange(node, self._snapshot(node))
