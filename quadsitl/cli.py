@@ -191,6 +191,9 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
 
     sc = _load_scenario(scenario_name, duration, seed)
     check_output_file(tlog_path, "--tlog", "sim")
+    ctx = click.get_current_context()
+    if not nmea_spec and ctx.get_parameter_source("baud") == click.core.ParameterSource.COMMANDLINE:
+        click.echo("quadsitl sim: ignored: --baud (it is the rate of --nmea, not given)", err=True)
     if control_source is None:
         control_source = sc.control_source if estimator != "none" and not no_lockstep else "truth"
     link = None

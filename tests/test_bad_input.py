@@ -201,3 +201,11 @@ def test_an_interrupted_flight_is_scored_as_far_as_it_flew(tmp_path):
     doc = json.loads(out)
     # (how far it got depends on the machine's speed: only that it stopped early is asserted)
     assert doc["interrupted"] and doc["sim_time_s"] < 250 and "interrupted at" in doc["note"] and tlog.exists()
+
+
+def test_options_that_cannot_take_effect_are_said_to_be_ignored():
+    readme = os.path.join(os.path.dirname(__file__), "..", "README.md")  # any file: never read without a link
+    r = _run(["estimate", "--gcs", "none", "--signing-key", readme, "--baud", "9600", "--idle-exit", "0.2"])
+    assert "ignored: --signing-key" in r.output and "ignored: --baud" in r.output, r.output
+    r = _run(["sim", "--estimator", "none", "--duration", "0.1", "--baud", "9600"])
+    assert r.exit_code == 0 and "ignored: --baud" in r.output, r.output

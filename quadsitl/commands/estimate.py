@@ -39,6 +39,12 @@ def parse_declination(value: str):
     return v
 
 
+def _given(name: str) -> bool:
+    """True when the option ``name`` came from the command line (not its default)."""
+    ctx = click.get_current_context(silent=True)
+    return ctx is not None and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
+
+
 def core_options(f):
     """Options shared by every command that builds an EstimatorCore."""
     f = click.option("--compass-offsets", "compass_offsets", type=click.Path(exists=True, dir_okay=False),
@@ -203,6 +209,15 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
         except (ValueError, LinkError) as exc:
             click.echo(f"quadsitl estimate: --gcs: {str(exc).replace(full, spec)}", err=True)
             sys.exit(2)
+    ignored = []
+    if signing_key and not gcs_links:
+        ignored.append("--signing-key (no ground-station link: --gcs none)")
+    if "none" in gcs and gcs_links:
+        ignored.append("--gcs none (other --gcs links given: those are used)")
+    if not gps_serial and _given("baud"):
+        ignored.append("--baud (it is the rate of --gps-serial, not given)")
+    for what in ignored:
+        click.echo(f"quadsitl estimate: ignored: {what}", err=True)
     face = None
     if gcs_links:
         import time as _time
