@@ -6,7 +6,6 @@ own DCM")."""
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import pytest
@@ -18,14 +17,7 @@ from quadsitl.frames import GRAVITY, quat_from_euler, quat_to_euler
 from quadsitl.replay import replay
 from quadsitl.samples import ImuSample, MagSample
 
-LOGS = "/work/shared/data/logs"
-
-
-def _real(name):
-    p = os.path.join(LOGS, name)
-    if not os.path.exists(p):
-        pytest.skip(f"{p} absent (real logs live in /work/shared/data/logs)")
-    return p
+from helpers_data import real_log as _real
 
 
 def _heading_correction(p, accel_b, yaw_err_deg=10.0):

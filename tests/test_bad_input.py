@@ -13,9 +13,9 @@ from click.testing import CliRunner
 from protocol.logsource import open_log
 from quadsitl.cli import main
 
+from helpers_data import real_log
 from test_replay import write_hil_tlog
 
-LOG171 = "/work/shared/data/logs/dronekit_la_log171.bin"
 
 
 def _run(args):
@@ -115,16 +115,15 @@ def test_a_damaged_dataflash_log_is_counted_not_printed(tmp_path, capfd):
     # pymavlink's compiled indexer prints a "bad header" line per byte it steps over to file
     # descriptor 2 (3000 lines here, 122871 for 5 MB of garbage), past Python's redirection:
     # the reader now captures the descriptors and counts the stretch
-    if not os.path.exists(LOG171):
-        pytest.skip(f"{LOG171} absent (real logs live in /work/shared/data/logs)")
-    data = open(LOG171, "rb").read()
+    log171 = real_log("dronekit_la_log171.bin")
+    data = open(log171, "rb").read()
     p = tmp_path / "spliced.bin"
     p.write_bytes(data[:200000] + bytes(3000) + data[200000:])  # zeros: no header can form in them
     s = open_log(p)
     out, err = capfd.readouterr()
     assert "bad header" not in out + err
     assert s.stats.skipped_bytes == 3000 and s.stats.resyncs == 1
-    assert len(s.of_kind("imu")) >= len(open_log(LOG171).of_kind("imu")) - 1
+    assert len(s.of_kind("imu")) >= len(open_log(log171).of_kind("imu")) - 1
 
 
 def test_params_for_a_filter_not_running_are_reported():
@@ -147,9 +146,7 @@ def test_a_dataflash_format_the_damage_changed_is_skipped_and_counted(tmp_path):
     # found by flipping bytes in real logs: a damaged FMT record gave GPS messages without the
     # HDop column, and DFReader's AttributeError escaped the reader; now such messages are
     # skipped and counted, and the rest of the log is read
-    src = "/work/shared/data/logs/erle_pxf_Loiter_RTL.bin"
-    if not os.path.exists(src):
-        pytest.skip(f"{src} absent (real logs live in /work/shared/data/logs)")
+    src = real_log("erle_pxf_Loiter_RTL.bin")
     data = open(src, "rb").read()
     i = data.index(b"Status,TimeMS,Week,NSats,HDop")  # the GPS FMT record's column names
     p = tmp_path / "fmt.bin"

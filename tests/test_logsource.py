@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 import pytest
@@ -10,14 +9,7 @@ import pytest
 from protocol.logsource import HilRecording, LogFormatError, SensorStream, open_log
 from quadsitl.frames import GRAVITY
 
-LOGS = "/work/shared/data/logs"
-
-
-def _real(name):
-    p = os.path.join(LOGS, name)
-    if not os.path.exists(p):
-        pytest.skip(f"{p} absent (real logs live in /work/shared/data/logs)")
-    return p
+from helpers_data import real_log as _real
 
 
 def _first_seconds(stream, kind, seconds=2.0):

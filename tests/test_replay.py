@@ -18,7 +18,8 @@ from quadsitl.cli import main
 from quadsitl.estimation import ATTITUDE_FILTERS, FLIGHT_PARAMS, POSITION_FILTERS, CoreConfig, EstimatorCore
 from quadsitl.replay import replay
 
-LOGS = "/work/shared/data/logs"
+from helpers_data import real_log as _real
+
 CFG = CoreConfig(declination_deg=2.5)  # fixed: no IGRF look-up in the test
 
 
@@ -158,12 +159,6 @@ def test_cli_missing_file_exit_2(tmp_path):
     r = CliRunner().invoke(main, ["replay", str(tmp_path / "nope.tlog")])
     assert r.exit_code == 2 and "no such file" in r.output
 
-
-def _real(name):
-    p = os.path.join(LOGS, name)
-    if not os.path.exists(p):
-        pytest.skip(f"{p} absent (real logs live in /work/shared/data/logs)")
-    return p
 
 
 def test_dronekit_log171_vs_att():
