@@ -63,6 +63,7 @@ ACCEL_YAW = ("none", "ardupilot", "sin_roll")
 """The uses of the GPS-referenced accelerometer error's earth-z part (``DcmParams.accel_yaw``)."""
 
 YAW_I_MAX_GAP_S = 2.0
+"""No yaw integrator update after a magnetometer gap this long (ArduPilot)."""
 
 ARDUPILOT_YAW_P_DECAY = 0.97
 """ArduPilot's factor on the held heading correction at every DCM update without a new heading."""
@@ -74,7 +75,6 @@ def ardupilot_yaw_p_decay_tau_s(loop_hz: float) -> float:
     Plane; SCHED_LOOP_RATE where logged): 82 ms at 400 Hz."""
     check_range("loop_hz", loop_hz, 0.0, 100000.0, lo_open=True)
     return -1.0 / (loop_hz * math.log(ARDUPILOT_YAW_P_DECAY))
-"""No yaw integrator update after a magnetometer gap this long (ArduPilot)."""
 
 
 @dataclass(frozen=True)

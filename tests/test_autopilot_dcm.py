@@ -141,7 +141,7 @@ def test_our_dcm_set_up_as_ardupilots_follows_it_on_the_compassless_erle_copter(
     # within 1.0 deg RMS, under the 1.43 / 2.01 deg the same filter scores against it with the
     # thesis's gains (kp 0.2), so taking the log's settings is what the test checks; yaw within
     # 3 deg over 220 s from the seeded heading, where a gyro-only heading drifts away (our main
-    # run, unseeded, is 83 deg off). Measured: 0.85 / 0.82 / 1.81 deg.
+    # run, unseeded, is 83 deg off). Measured: 0.84 / 0.81 / 1.78 deg (session 10).
     res = replay(_real("erle_pxf_Loiter_RTL.bin"), CoreConfig(attitude=("dcm",)))
     ap = res.autopilot_dcm
     assert ap["reference"] == "ATT" and ap["settings"]["kp"] == pytest.approx(0.1, rel=1e-6)
