@@ -417,28 +417,83 @@ def _gps_utc(m) -> datetime.datetime | None:
     return gps_time - datetime.timedelta(seconds=leap)
 
 
+class _ReaderOutput:
+    """What pymavlink's DataFlash reader prints, counted line by line as it comes and never kept
+    whole: a damaged stretch is a "bad header" line per byte (tens of megabytes of text for a
+    megabyte of damage), then "Skipped N bad bytes"."""
+
+    def __init__(self):
+        self.bad_header = 0
+        self.bad = 0  # "bad msg" / "Failed to parse" lines
+        self.skipped_runs = 0
+        self.skipped_bytes = 0
+        self._rest = ""
+
+    def feed(self, text: str) -> None:
+        lines = (self._rest + text).split("\n")
+        self._rest = lines.pop()
+        for line in lines:
+            self._line(line)
+
+    def close(self) -> None:
+        if self._rest:
+            self._line(self._rest)
+            self._rest = ""
+
+    def _line(self, line: str) -> None:
+        if _BAD_HEADER.search(line):
+            self.bad_header += 1
+        elif _BAD.search(line):
+            self.bad += 1
+        m = _SKIPPED.search(line)
+        if m:
+            self.skipped_runs += 1
+            self.skipped_bytes += int(m.group(1))
+
+
+class _Sink(io.TextIOBase):
+    """A text stream that hands everything written to it to a :class:`_ReaderOutput`."""
+
+    def __init__(self, out: _ReaderOutput):
+        self._out = out
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, text: str) -> int:
+        self._out.feed(text)
+        return len(text)
+
+
 @contextlib.contextmanager
-def _all_output_to(sink: io.StringIO):
-    """Send stdout and stderr into ``sink``, Python's and the file descriptors' both: pymavlink's
-    compiled DataFlash indexer prints its 'bad header' lines to file descriptor 2, past
-    ``contextlib.redirect_stderr`` (thousands of lines on a damaged log)."""
+def _all_output_counted(out: _ReaderOutput):
+    """Send stdout and stderr into ``out``, Python's streams and the file descriptors both:
+    pymavlink's compiled DataFlash indexer prints its 'bad header' lines to file descriptor 2,
+    past ``contextlib.redirect_stderr``. The descriptors go to a temporary file, counted in
+    chunks afterwards (memory stays flat; a pipe read by a thread would deadlock, since the
+    indexer writes holding the GIL). The swap is process-wide: what another thread prints
+    meanwhile is counted and dropped too."""
     import ctypes
     import tempfile
 
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()
+    saved = []
     try:
-        saved = (os.dup(1), os.dup(2))
+        saved.append(os.dup(1))
+        saved.append(os.dup(2))
     except OSError:  # no usable descriptors (an embedding host): Python's streams only
-        with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+        for fd in saved:
+            os.close(fd)
+        with contextlib.redirect_stdout(_Sink(out)), contextlib.redirect_stderr(_Sink(out)):
             yield
         return
     with tempfile.TemporaryFile() as tmp:
         try:
             os.dup2(tmp.fileno(), 1)
             os.dup2(tmp.fileno(), 2)
-            with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+            with contextlib.redirect_stdout(_Sink(out)), contextlib.redirect_stderr(_Sink(out)):
                 yield
         finally:
             with contextlib.suppress(Exception):
@@ -448,7 +503,12 @@ def _all_output_to(sink: io.StringIO):
             os.close(saved[0])
             os.close(saved[1])
             tmp.seek(0)
-            sink.write(tmp.read().decode(errors="replace"))
+            while True:
+                chunk = tmp.read(1 << 20)
+                if not chunk:
+                    break
+                out.feed(chunk.decode(errors="replace"))
+            out.close()
 
 
 def _read_dataflash(path: str) -> SensorStream:
@@ -462,8 +522,8 @@ def _read_dataflash(path: str) -> SensorStream:
     params: dict = {}
     home_s = None
     t_last = None  # s, boot time of the latest timed message (3.x EV records carry no time of their own)
-    captured = io.StringIO()
-    with _all_output_to(captured):
+    printed = _ReaderOutput()
+    with _all_output_counted(printed):
         try:
             reader = DFReader.DFReader_binary(path)
         except Exception as exc:  # DFReader raises bare exceptions on hopeless files
@@ -536,15 +596,12 @@ def _read_dataflash(path: str) -> SensorStream:
                 stats.skipped_packets += 1
                 counts["bad_format"] = counts.get("bad_format", 0) + 1
         stats.skipped_bytes = max(0, int(getattr(reader, "data_len", 0)) - int(getattr(reader, "offset", 0)))
-    text = captured.getvalue()
-    skipped_runs = _SKIPPED.findall(text)
-    stepped = sum(int(x) for x in skipped_runs)
     # a damaged stretch: a "bad header" line per byte stepped over, then "Skipped N bad bytes"
     # (both of pymavlink's indexers); count each byte once, each stretch as one skip
-    stats.skipped_bytes += max(stepped, len(_BAD_HEADER.findall(text)))
-    stats.skipped_packets += len(_BAD.findall(text)) + len(skipped_runs)
+    stats.skipped_bytes += max(printed.skipped_bytes, printed.bad_header)
+    stats.skipped_packets += printed.bad + printed.skipped_runs
     if stats.skipped_bytes:
-        stats.resyncs = len(skipped_runs)
+        stats.resyncs = printed.skipped_runs
     if not counts.get("IMU"):
         raise LogFormatError(f"{path}: a DataFlash log with no IMU sample")
     events.sort(key=lambda e: e.t_s)

@@ -127,31 +127,34 @@ def fly_once(sc, attitude, position, declination, gps_accel, control_source, spe
     from sitl.simulation import Simulation
 
     port = free_udp_port()
-    nmea, extra = None, ()
-    if gps_source == "nmea":
-        from quadsitl.nodes.nmea_out import attach_nmea
-
-        nmea, device = attach_nmea("pty", 4800, paced=speed is not None)
-        extra = ("--gps-serial", device, "--baud", "4800")
-    tlog = TlogWriter(tlog_path) if tlog_path else None  # before the child starts: nothing to orphan
-    proc = start_estimator(port, attitude, position, declination, gps_accel, gcs=gcs, extra=extra,
-                           params_files=params_files, tuning=tuning, gyro_cal_s=gyro_cal_s,
-                           compass_offsets=compass_offsets, gps_delay_s=gps_delay_s)
-    saved = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    apply_placement(placement, proc.pid)
-    link = UdpLink(f"udpout:127.0.0.1:{port}")
+    nmea = tlog = proc = link = saved = None
     hits = []  # Ctrl-C: the flight stops after the frame in hand and is scored as far as it got
-    try:
+    try:  # whatever fails on the way, everything opened so far is closed (the child stopped)
+        extra = ()
+        if gps_source == "nmea":
+            from quadsitl.nodes.nmea_out import attach_nmea
+
+            nmea, device = attach_nmea("pty", 4800, paced=speed is not None)
+            extra = ("--gps-serial", device, "--baud", "4800")
+        tlog = TlogWriter(tlog_path) if tlog_path else None
+        proc = start_estimator(port, attitude, position, declination, gps_accel, gcs=gcs, extra=extra,
+                               params_files=params_files, tuning=tuning, gyro_cal_s=gyro_cal_s,
+                               compass_offsets=compass_offsets, gps_delay_s=gps_delay_s)
+        saved = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+        apply_placement(placement, proc.pid)
+        link = UdpLink(f"udpout:127.0.0.1:{port}")
         sim = Simulation(sc)
         node = SimNode(sim, link=link, tlog=tlog, lockstep=True, speed=speed, wait_s=wait_s,
                        control_source=control_source, record_answers=True, progress=progress, nmea=nmea)
         with stop_on_sigint(node, hits):
             stats = node.run()
     finally:
-        link.close()
+        if link is not None:
+            link.close()
         if tlog is not None:
             tlog.close()
-        stop_process(proc)
+        if proc is not None:
+            stop_process(proc)
         if nmea is not None:
             nmea.close()
         if saved is not None:

@@ -481,6 +481,12 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
                     for fu in as_completed(futs):
                         results.append(fu.result())
                         bar.update(1)
+                except KeyboardInterrupt:
+                    # the flights already handed to the workers would run on (and exit would wait
+                    # for them): stop the workers themselves
+                    for proc in list(getattr(pool, "_processes", {}).values()):
+                        proc.terminate()
+                    raise
                 finally:
                     pool.shutdown(wait=False, cancel_futures=True)
         except KeyboardInterrupt:
