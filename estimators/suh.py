@@ -568,7 +568,12 @@ class SuhFilter(HeadingAge):
                 self._heading_known = True
                 self.counters["heading_late"] += 1
 
-        q0, bg0, ba0 = self._q, self._bg, self._ba  # the step's start, should it have to be undone
+        # the step's start, should it have to be undone: the state, the adaptive scheme's window
+        # slot and history (written in place), the counters; not the static monitor and the GPS
+        # averager, which keep the sample
+        slot = self._n_res % p.ext_acc_window
+        undo = (self._q, self._bg, self._ba, self._P, self._n_res, slot, self._res[slot].copy(),
+                list(self._excess), self._Qa, dict(self.counters))
         try:
             omega = (g - self._bg).tolist()
             self._q, self._P = predict(
@@ -612,9 +617,13 @@ class SuhFilter(HeadingAge):
                     self._fuse_mag(m / m_norm)
         except np.linalg.LinAlgError:
             # a covariance the step made singular: only a sensor value far outside any physical
-            # range does it (a 1e30 rad/s gyro sample, found by tests/test_fuzz_filters.py);
-            # the step is undone and the covariance started afresh, as the guard below does
-            self._q, self._bg, self._ba = q0, bg0, ba0
+            # range does it (a 5e8 rad/s gyro sample; tests/test_fuzz_filters.py found it at 1e30,
+            # which MAX_ABS_SAMPLE now rejects first); the step is undone and the covariance
+            # started afresh, as the guard below does
+            (self._q, self._bg, self._ba, _, self._n_res, slot, row, self._excess, self._Qa, counters) = undo
+            self._res[slot] = row
+            self.counters.clear()
+            self.counters.update(counters)
             self._P = self._P0.copy()
             self.counters["covariance_reset"] += 1
             return self._q.copy()

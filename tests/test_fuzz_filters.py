@@ -110,3 +110,33 @@ def test_no_stream_of_bad_samples_breaks_a_filter(name, stream, seed):
     # every sample with a non-finite value (the GPS acceleration given with it included) was
     # rejected whole and counted
     assert f.counters.get("nonfinite", 0) == nonfinite, (name, dict(f.counters))
+
+
+def test_suh_undoes_a_step_its_covariance_algebra_cannot_take():
+    # an absurd but in-range sample can make Suh's innovation covariance singular (a 1e8 rad/s
+    # gyro sample did on one state of this stream; which value does depends on the state), so the
+    # undo is tested on a LinAlgError raised after the accelerometer update has written its
+    # window: state, adaptive window and counters as before the step (but covariance_reset), the
+    # covariance back to its start, and the filter runs on
+    f = suh.SuhFilter(suh.SuhParams())
+    rng = np.random.default_rng(3)
+    for i in range(200):
+        f.update(rng.normal(0, 0.01, 3), GOOD_ACC + rng.normal(0, 0.05, 3), GOOD_MAG if i % 3 == 0 else None, 0.004)
+    q, n_res, res, counters = f.q_nb, f._n_res, f._res.copy(), dict(f.counters)
+    real = f._fuse_accel
+
+    def singular(*args, **kw):
+        real(*args, **kw)
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    f._fuse_accel = singular
+    f.update(rng.normal(0, 0.01, 3), GOOD_ACC, GOOD_MAG, 0.004)
+    del f._fuse_accel
+    assert f.counters["covariance_reset"] == counters["covariance_reset"] + 1
+    assert {k: v for k, v in f.counters.items() if k != "covariance_reset"} == \
+        {k: v for k, v in counters.items() if k != "covariance_reset"}
+    assert np.array_equal(f.q_nb, q) and f._n_res == n_res and np.array_equal(f._res, res)
+    assert np.array_equal(f.covariance, f._P0)
+    for i in range(50):
+        f.update(rng.normal(0, 0.01, 3), GOOD_ACC, GOOD_MAG if i % 3 == 0 else None, 0.004)
+        _assert_sane(f, i)
