@@ -327,7 +327,9 @@ class EstimatorCore:
         each filter onto the new reference at its own heading gain. This is what ArduPilot's
         DCM does when its automatic declination is set (its attitude is in the true frame, and
         only the earth-field reference changes). Between frames only: a frame's other filters
-        still pending are run first."""
+        still pending are run first. In automatic mode (``declination_deg`` None) the IGRF at
+        the first fix still replaces a declination set before it, as ArduPilot's automatic
+        declination replaces COMPASS_DEC."""
         if not math.isfinite(declination_rad):
             raise ValueError(f"declination_rad must be finite, got {declination_rad!r}")
         if self._others_pending is not None:

@@ -10,6 +10,7 @@ core passed it on as NaN, which this test found)."""
 from __future__ import annotations
 
 import math
+import zlib
 
 import numpy as np
 import pytest
@@ -28,6 +29,7 @@ CONFIGS = {
 }
 
 WEIRD = (math.nan, math.inf, -math.inf, 1e30, 1e6)
+N_FRAMES = 700
 
 frame = st.one_of(
     st.just(("good", None, None)),
@@ -51,11 +53,14 @@ def _check(out, where):
 
 
 @pytest.mark.parametrize("name", sorted(CONFIGS))
-@settings(max_examples=20, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(stream=st.lists(frame, min_size=10, max_size=400), seed=st.integers(0, 2**32 - 1))
-def test_no_stream_of_broken_frames_breaks_the_core(name, stream, seed):
-    rng = np.random.default_rng(seed)
+@settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(events=st.dictionaries(st.integers(0, N_FRAMES - 1), frame, max_size=40), seed=st.integers(0, 2**32 - 1))
+def test_no_stream_of_broken_frames_breaks_the_core(name, events, seed):
+    # N_FRAMES frames (2.8 s at 250 Hz: the 1 s rest calibration closes, 28 GPS fixes give the
+    # GPS acceleration, 23 compass readings) with up to 40 of them broken by the drawn events
+    rng = np.random.default_rng([seed, zlib.crc32(name.encode())])
     core = EstimatorCore(CONFIGS[name])
+    stream = [events.get(i, ("good", None, None)) for i in range(N_FRAMES)]
     t = 0.0
     mag_b = np.array([0.49, 0.0, 0.87]) * 47e-6
     for i, (kind, what, value) in enumerate(stream):

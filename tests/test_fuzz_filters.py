@@ -11,6 +11,7 @@ a larger ``max_examples`` (3000 per filter found nothing more in session 10)."""
 from __future__ import annotations
 
 import math
+import zlib
 
 import numpy as np
 import pytest
@@ -31,6 +32,8 @@ FILTERS = {
 }
 
 GOOD_MAG = np.array([0.49, 0.0, 0.87]) * 47e-6  # a field at 60 deg dip, tesla
+N_SAMPLES = 300
+GOOD = ("good", "", 0, 0.0)
 GOOD_ACC = np.array([0.0, 0.0, -GRAVITY])
 
 # what may go wrong with one sample: (kind, sensor, axis, value)
@@ -68,11 +71,15 @@ def _assert_sane(f, where):
 
 @pytest.mark.parametrize("name", sorted(FILTERS))
 @settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(stream=st.lists(sample, min_size=5, max_size=300), seed=st.integers(0, 2**32 - 1))
-def test_no_stream_of_bad_samples_breaks_a_filter(name, stream, seed):
-    rng = np.random.default_rng(seed)
+@given(events=st.dictionaries(st.integers(0, N_SAMPLES - 1), sample, max_size=40), seed=st.integers(0, 2**32 - 1))
+def test_no_stream_of_bad_samples_breaks_a_filter(name, events, seed):
+    # N_SAMPLES samples (1.2 s at 250 Hz: past the alignment, a compass every 3rd sample, a GPS
+    # acceleration every 5th) with up to 40 of them replaced by the drawn events; the filter's
+    # name varies the noise, so that each filter sees its own streams
+    rng = np.random.default_rng([seed, zlib.crc32(name.encode())])
     f = FILTERS[name]()
     nonfinite = 0
+    stream = [events.get(i, GOOD) for i in range(N_SAMPLES)]
     for i, (kind, sensor, axis, value) in enumerate(stream):
         gyro = rng.normal(0.0, 0.01, 3)
         acc = GOOD_ACC + rng.normal(0.0, 0.05, 3)

@@ -20,6 +20,7 @@ from quadsitl.nodes.estimate_node import EstimateNode
 # the special values first: hypothesis draws NaN from floats() only rarely
 F32 = st.one_of(st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 9.81, -9.81, 1e-45, 3.4e38]),
                 st.floats(width=32, allow_nan=True, allow_infinity=True))
+N_FRAMES = 250
 IMU_MAG_BARO_BITS = 0x1FFF  # accel, gyro, mag, abs pressure, diff pressure, pressure alt, temperature
 
 
@@ -57,10 +58,14 @@ def _finite_answer(msgs):
             assert all(math.isfinite(x) for x in flat), (t, d)
 
 
-@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(stream=st.lists(frame, min_size=5, max_size=120), seed=st.integers(0, 2**32 - 1))
-def test_what_a_sender_can_put_on_the_wire_never_breaks_the_node(stream, seed):
+@settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(events=st.dictionaries(st.integers(0, N_FRAMES - 1), frame, max_size=40), seed=st.integers(0, 2**32 - 1))
+def test_what_a_sender_can_put_on_the_wire_never_breaks_the_node(events, seed):
+    # N_FRAMES sensor datagrams (1 s at 250 Hz, a GPS fix every 25th) with up to 40 of them
+    # replaced by the drawn ones
     rng = np.random.default_rng(seed)
+    good_frame = ("good", [0.0] * 13, None, b"")
+    stream = [events.get(i, good_frame) for i in range(N_FRAMES)]
     node = EstimateNode(EstimatorCore(CoreConfig(declination_deg=2.5)), None)
     mav = make_mav(1, 1)
     dec = Decoder()

@@ -111,37 +111,45 @@ class GcsBridge:
         return self.face
 
     def apply_pending(self, node) -> None:
-        """Apply queued PARAM_SETs to the node's core (called at the start of a frame)."""
-        core = node.core
+        """Apply queued PARAM_SETs to the node's core (called at the start of a frame); one that
+        fails is dropped by the safety net (:meth:`_handler_failed`)."""
         while self.pending:
             name, value = self.pending.pop(0)
-            if name == "AHRS_PRIMARY":
-                want = [k for k, v in PRIMARY_CODES.items() if v == int(value)][0]
-                if want in core.filters:
-                    node.primary = want
-                    self.applied += 1
-                else:
-                    self.refused += 1  # not running: keep the one in force
-                    self.face.params.set("AHRS_PRIMARY", PRIMARY_CODES[node.primary])
-            elif name == "COMPASS_DEC":
-                core.declination_rad = math.radians(value)
-                core.declination_source = "parameter"
+            try:
+                self._apply(node, name, value)
+            except Exception as exc:  # noqa: BLE001 - a ground station's message never stops the estimator
+                self._handler_failed(f"PARAM_SET {name}", exc)
+
+    def _apply(self, node, name: str, value: float) -> None:
+        core = node.core
+        if name == "AHRS_PRIMARY":
+            want = [k for k, v in PRIMARY_CODES.items() if v == int(value)][0]
+            if want in core.filters:
+                node.primary = want
                 self.applied += 1
-            elif name.startswith("COMPASS_OFS_"):
-                ofs_mg = [float(self.face.params[f"COMPASS_OFS_{a}"]) for a in "XYZ"]
-                core.set_mag_offsets([-v * T_PER_MGAUSS for v in ofs_mg])
-                self.applied += 1
-            elif name in GAINS:
-                filt, fld, *_ = GAINS[name]
-                f = core.filters[filt]
-                try:
-                    params = dataclasses.replace(f.params, **{fld: float(value)})
-                except ValueError:
-                    self.refused += 1
-                    self.face.params.set(name, float(getattr(f.params, fld)))
-                    continue
-                core.filters[filt] = retuned(f, params)
-                self.applied += 1
+            else:
+                self.refused += 1  # not running: keep the one in force
+                self.face.params.set("AHRS_PRIMARY", PRIMARY_CODES[node.primary])
+        elif name == "COMPASS_DEC":
+            # as ArduPilot's DCM takes a new declination: no jump, the compass turns the
+            # headings onto it at each filter's gain
+            core.set_declination(math.radians(value), "parameter")
+            self.applied += 1
+        elif name.startswith("COMPASS_OFS_"):
+            ofs_mg = [float(self.face.params[f"COMPASS_OFS_{a}"]) for a in "XYZ"]
+            core.set_mag_offsets([-v * T_PER_MGAUSS for v in ofs_mg])
+            self.applied += 1
+        elif name in GAINS:
+            filt, fld, *_ = GAINS[name]
+            f = core.filters[filt]
+            try:
+                params = dataclasses.replace(f.params, **{fld: float(value)})
+            except ValueError:
+                self.refused += 1
+                self.face.params.set(name, float(getattr(f.params, fld)))
+                return
+            core.filters[filt] = retuned(f, params)
+            self.applied += 1
 
     def _snapshot(self, node):
         out = node.last_output
@@ -180,7 +188,10 @@ class GcsBridge:
                         link.send(pkt)
                         if tlog is not None:
                             tlog.write(t_us, pkt)
-        packets = face.tick(now, snapshot)
+        try:
+            packets = face.tick(now, snapshot)
+        except Exception as exc:  # noqa: BLE001 - the ground-station link never stops the estimator
+            packets = self._handler_failed("tick", exc)
         if packets:
             data = b"".join(packets)
             for link in self.links:
@@ -189,11 +200,12 @@ class GcsBridge:
                 for pkt in packets:
                     tlog.write(t_us, pkt)
 
-    def _handler_failed(self, msg, exc) -> list:
-        """A message the face could not handle (a fault of ours, not the sender's): counted in
-        ``handler_errors``, said once per message type on stderr, and dropped, so that the
-        estimation and the lock-step go on (tests/test_fuzz_gcs.py is what should find these)."""
-        name = msg.get_type()
+    def _handler_failed(self, what, exc) -> list:
+        """A message (or a parameter change, or the face's tick: ``what``, a message or a name)
+        the face could not handle, a fault of ours, not the sender's: counted in
+        ``handler_errors``, said once per kind on stderr, and dropped, so that the estimation and
+        the lock-step go on (tests/test_fuzz_gcs.py is what should find these)."""
+        name = what if isinstance(what, str) else what.get_type()
         self.handler_errors[name] = self.handler_errors.get(name, 0) + 1
         if self.handler_errors[name] == 1:
             print(f"quadsitl estimate: a ground-station {name} could not be handled ({type(exc).__name__}: {exc}); "
