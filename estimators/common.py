@@ -663,7 +663,15 @@ class StreamingAttitudeFilter:
 
     def _update_floats(self, g, a, m, dt, r) -> None:
         c = self._counters
-        if not (usable3(g) and usable3(a) and (m is None or usable3(m)) and (r is None or usable3(r))):
+        # one sum of magnitudes first (within the bound: every component is; NaN fails it), the
+        # exact per-component rule only then: the common case stays as cheap as before the bound
+        tot = abs(g[0]) + abs(g[1]) + abs(g[2]) + abs(a[0]) + abs(a[1]) + abs(a[2])
+        if m is not None:
+            tot += abs(m[0]) + abs(m[1]) + abs(m[2])
+        if r is not None:
+            tot += abs(r[0]) + abs(r[1]) + abs(r[2])
+        if not tot <= MAX_ABS_SAMPLE and not (
+                usable3(g) and usable3(a) and (m is None or usable3(m)) and (r is None or usable3(r))):
             c["nonfinite"] += 1
             return
         c["updates"] += 1
