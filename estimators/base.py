@@ -13,6 +13,9 @@ Attitude filters (``estimators.dcm``, ``.madgwick``, ``.suh``, ``.ferrarese``):
   ``dt`` seconds since the previous sample, ``accel_ref_n`` the kinematic acceleration in NED
   (m/s^2) from GPS velocity when known. Properties ``q_nb`` (4,), ``gyro_bias_b`` (3,),
   ``covariance`` (ndarray or None), ``counters`` (dict of rejected/skipped samples).
+  ``update``'s return value is not part of the interface (Suh and Ferrarese return ``q_nb``;
+  DCM and Madgwick return nothing, which spares their hot path a DCM-to-quaternion conversion):
+  read ``q_nb``.
 * ``batch(params, gyro_b, accel_b, mag_b, dt, accel_ref_n=None, q0=None) -> q_nb[N, 4]``:
   arrays over N samples (``mag_b`` rows of NaN where no magnetometer sample), numerically
   identical to calling ``update`` N times.

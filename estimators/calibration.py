@@ -205,7 +205,15 @@ class CrassidisMagCalibrator:
     noise (same unit). ``bias0``/``soft_iron0`` initial guess (default zero), ``p0_bias``
     (unit of the readings) and ``p0_soft_iron`` (dimensionless) initial 1-sigma.
     Non-finite readings are rejected and counted; so are readings whose innovation fails a
-    chi-square gate (``gate_sigma`` sigmas)."""
+    chi-square gate (``gate_sigma`` sigmas).
+
+    Start it near the answer: ``bias0`` from a batch fit (:func:`hard_iron_known_norm`,
+    :func:`hard_iron_least_squares`), as the estimator core does. The EKF's convergence is
+    local: from a zero start on a hard iron of half the field (24 uT) its first nonlinear
+    updates shrink P faster than b closes in, and the gate then refuses most later readings
+    (session 11 review: 2571 of 3000 refused, b 3.9 uT off with a 0.18 uT 3-sigma, on tumbling
+    attitudes); on slowly turning attitudes it converges 30 uT off even with no gate at all. A
+    zero start is sound only for a hard iron of a few uT."""
 
     def __init__(
         self,

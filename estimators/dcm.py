@@ -57,7 +57,9 @@ TAYLOR_MAX_DEV = 1e-4
 ``| |v|^2 - 1 |`` is below this (residual ``3/8 dev^2``), the exact ``1/|v|`` otherwise."""
 
 RENORM_MIN, RENORM_MAX = 0.5, 2.0
-"""ArduPilot's sane range of the renormalisation factor ``1/|v|``; outside it the step is undone."""
+"""Sane range of the renormalisation factor ``1/|v|``; outside it the step is undone. ArduPilot
+only warns outside this range and resets outside (1e-6, 1e6); docs/attitude_filters.md says why
+ours is stricter (a step above ~2.6 rad, which our ``dt`` allows)."""
 
 ACCEL_YAW = ("none", "ardupilot", "sin_roll")
 """The uses of the GPS-referenced accelerometer error's earth-z part (``DcmParams.accel_yaw``)."""
