@@ -102,19 +102,24 @@ class SetResult:
     WRONG_TYPE = "wrong_type"  # a param_type that is neither REAL32 nor the parameter's own
     NOT_INTEGER = "not_integer"  # a fractional value for an integer parameter
     NOT_FINITE = "not_finite"
+    REFUSED = "refused"  # in range, but the vehicle cannot take it now (``validate``)
 
-    REJECTIONS = (UNKNOWN, OUT_OF_RANGE, WRONG_TYPE, NOT_INTEGER, NOT_FINITE)
+    REJECTIONS = (UNKNOWN, OUT_OF_RANGE, WRONG_TYPE, NOT_INTEGER, NOT_FINITE, REFUSED)
 
 
 class ParamTable:
     """Parameters in a fixed order (the order of ``specs`` is PARAM_VALUE's ``param_index``).
 
     ``on_change(name, value)`` is called after an accepted set that changed the value (the node
-    applies it on its next frame).  Values are held as the wire can carry them: REAL32 rounded to
-    single precision, integers as ``int``.
+    applies it on its next frame).  ``validate(name, value)``, when given, is asked last about a
+    value that passed every other check; False refuses it (``SetResult.REFUSED``: e.g. a primary
+    filter that is not running), so the PARAM_VALUE answer already carries the value in force.
+    Values are held as the wire can carry them: REAL32 rounded to single precision, integers as
+    ``int``.
     """
 
-    def __init__(self, specs: Iterable[ParamSpec], on_change: Callable[[str, float], None] | None = None):
+    def __init__(self, specs: Iterable[ParamSpec], on_change: Callable[[str, float], None] | None = None,
+                 validate: Callable[[str, float], bool] | None = None):
         self._specs: list[ParamSpec] = list(specs)
         if not self._specs:
             raise ValueError("ParamTable: expected at least one ParamSpec, got none")
@@ -127,6 +132,7 @@ class ParamTable:
             self._index[s.name] = i
         self._values: list[float] = [self._stored(s, s.value) for s in self._specs]
         self.on_change = on_change
+        self.validate = validate
         self.rejected: dict[str, int] = {r: 0 for r in SetResult.REJECTIONS}
         self.accepted = 0
 
@@ -184,6 +190,8 @@ class ParamTable:
             return SetResult.NOT_INTEGER
         if not spec.min <= value <= spec.max:
             return SetResult.OUT_OF_RANGE
+        if self.validate is not None and not self.validate(name, self._stored(spec, round(value) if spec.is_integer else value)):
+            return SetResult.REFUSED
         return SetResult.ACCEPTED
 
     def set(self, name: str, value: float, param_type: int | None = None) -> str:
@@ -201,6 +209,12 @@ class ParamTable:
         if new != old and self.on_change is not None:
             self.on_change(name, new)
         return result
+
+    def restore(self, name: str, value: float) -> None:
+        """Put back the value in force after a change its owner could not apply (no checks, no
+        ``on_change``); the owner then announces it (:meth:`VehicleFace.param_value_packet`)."""
+        i = self.index(name)
+        self._values[i] = self._stored(self._specs[i], value)
 
 
 # --------------------------------------------------------------------------- snapshot
@@ -348,8 +362,15 @@ SENSORS_PRESENT = (
 )
 GEOFENCE_BIT = M.MAV_SYS_STATUS_GEOFENCE
 
-CAPABILITIES = M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-"""Honest capabilities: MAVLink 2 and float-cast parameters; no FTP, missions, offboard."""
+CAPABILITIES = (
+    M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+)
+"""Honest capabilities: MAVLink 2 and parameters as C casts to float (PARAM_ENCODE_C_CAST, and
+its deprecated predecessor PARAM_FLOAT for older ground stations); no FTP, missions, offboard."""
+
+MISSION_TYPES = (M.MAV_MISSION_TYPE_MISSION, M.MAV_MISSION_TYPE_FENCE, M.MAV_MISSION_TYPE_RALLY)
 
 # MAVLink FTP (https://mavlink.io/en/services/ftp.html)
 FTP_OP_TERMINATE_SESSION = 1
@@ -394,6 +415,9 @@ class FaceStats:
     commands: int = 0
     commands_unsupported: int = 0
     ftp_naks: int = 0
+    mode_requests: int = 0  # SET_MODE, DO_SET_MODE
+    arming_requests: int = 0
+    mission_requests: int = 0  # MISSION_REQUEST_LIST, MISSION_COUNT, MISSION_CLEAR_ALL
     signing_unsigned: int = 0  # protected messages ignored: no signature
     signing_bad: int = 0  # protected messages ignored: wrong key / replayed timestamp
     sent: dict = field(default_factory=dict)  # message name -> packets emitted
@@ -634,15 +658,30 @@ class VehicleFace:
             self.set_rate(name, rate)
             return [self._ack(msg, M.MAV_RESULT_ACCEPTED)]
         if cmd == M.MAV_CMD_GET_MESSAGE_INTERVAL:
-            name = _MSG_NAME.get(_msg_id(msg.param1))
-            if name is None:
-                return [self._ack(msg, M.MAV_RESULT_DENIED)]
-            iv = self._streams[name].interval_s
-            interval_us = -1 if iv == 0 else int(round(iv * 1e6))
+            msg_id = _msg_id(msg.param1)
+            if msg_id not in M.mavlink_map:
+                return [self._ack(msg, M.MAV_RESULT_DENIED)]  # not a message of the dialect
+            name = _MSG_NAME.get(msg_id)
+            if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+                interval_us = int(round(HEARTBEAT_PERIOD_S * 1e6))
+            elif name is None:
+                interval_us = 0  # MESSAGE_INTERVAL: 0 = not available (we cannot stream it)
+            else:
+                iv = self._streams[name].interval_s
+                interval_us = -1 if iv == 0 else int(round(iv * 1e6))  # -1 = disabled
             return [
                 self._ack(msg, M.MAV_RESULT_ACCEPTED),
-                self._out(M.MAVLink_message_interval_message(_MSG_ID[name], interval_us)),
+                self._out(M.MAVLink_message_interval_message(msg_id, interval_us)),
             ]
+        if cmd == M.MAV_CMD_DO_SET_MODE:
+            return [self._ack(msg, self._mode_result(msg.param1, msg.param2))]
+        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            # the estimator does not command the motors: it is armed while the vehicle flies
+            # (the heartbeat says so); asking for what holds is accepted, anything else denied
+            armed = self._last.armed if self._last is not None else False
+            want = msg.param1 == 1
+            self.stats.arming_requests += 1
+            return [self._ack(msg, M.MAV_RESULT_ACCEPTED if want and armed else M.MAV_RESULT_DENIED)]
         if cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return [self._ack(msg, M.MAV_RESULT_ACCEPTED), self._out(self.autopilot_version())]
         if cmd == M.MAV_CMD_GET_HOME_POSITION:
@@ -660,6 +699,29 @@ class VehicleFace:
             return [self._ack(msg, M.MAV_RESULT_DENIED)]
         self.stats.commands_unsupported += 1
         return [self._ack(msg, M.MAV_RESULT_UNSUPPORTED)]
+
+    def _mode_result(self, base_mode, custom_mode) -> int:
+        """DO_SET_MODE / SET_MODE: the one mode this vehicle has (``custom_mode``, STABILIZE) is
+        accepted; any other is FAILED, as ArduPilot answers a mode it cannot enter."""
+        self.stats.mode_requests += 1
+        ok = (math.isfinite(base_mode) and math.isfinite(custom_mode)
+              and int(base_mode) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and custom_mode == self.custom_mode)
+        return M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED
+
+    def _on_set_mode(self, msg, now_s):
+        if not self._for_us(msg.target_system):
+            self.stats.not_for_us += 1
+            return []
+        # ArduPilot answers the (deprecated) SET_MODE message with a COMMAND_ACK whose command
+        # is the message id, 11
+        result = self._mode_result(msg.base_mode, msg.custom_mode)
+        return [self._out(M.MAVLink_command_ack_message(
+            M.MAVLINK_MSG_ID_SET_MODE, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))]
+
+    def param_value_packet(self, name: str) -> bytes:
+        """PARAM_VALUE of ``name`` with the value in force: the bridge announces a set it had to
+        undo (docs/gcs.md), so a ground station never keeps a value the vehicle does not hold."""
+        return self._out(self._param_value(self.params.index(name)))
 
     def _answer_with(self, msg, name: str) -> list[bytes]:
         """ACK then the message, or ACK FAILED if it cannot be built yet (no snapshot / no home)."""
@@ -686,12 +748,40 @@ class VehicleFace:
             )
         ]
 
+    def _mission_ack(self, msg, result: int, mission_type: int) -> bytes:
+        return self._out(M.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result, mission_type))
+
     def _on_mission_request_list(self, msg, now_s):
         if not self._for_us(msg.target_system, msg.target_component):
             self.stats.not_for_us += 1
             return []
+        self.stats.mission_requests += 1
+        if msg.mission_type not in MISSION_TYPES:
+            # MAV_MISSION_TYPE_ALL is for MISSION_CLEAR_ALL only (common.xml)
+            return [self._mission_ack(msg, M.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
         # no missions, fences or rally points: an empty list ends the GCS's download at once
         return [self._out(M.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))]
+
+    def _on_mission_count(self, msg, now_s):
+        """An upload: this vehicle stores no items, so an empty one is accepted at once (it is
+        what we hold) and any other is refused with NO_SPACE before its first item."""
+        if not self._for_us(msg.target_system, msg.target_component):
+            self.stats.not_for_us += 1
+            return []
+        self.stats.mission_requests += 1
+        if msg.mission_type not in MISSION_TYPES:
+            return [self._mission_ack(msg, M.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        result = M.MAV_MISSION_ACCEPTED if msg.count == 0 else M.MAV_MISSION_NO_SPACE
+        return [self._mission_ack(msg, result, msg.mission_type)]
+
+    def _on_mission_clear_all(self, msg, now_s):
+        if not self._for_us(msg.target_system, msg.target_component):
+            self.stats.not_for_us += 1
+            return []
+        self.stats.mission_requests += 1
+        if msg.mission_type not in MISSION_TYPES + (M.MAV_MISSION_TYPE_ALL,):
+            return [self._mission_ack(msg, M.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        return [self._mission_ack(msg, M.MAV_MISSION_ACCEPTED, msg.mission_type)]  # nothing to clear
 
     # ------------------------------------------------------------------ outgoing
 
@@ -714,7 +804,10 @@ class VehicleFace:
 
     def _heartbeat(self, snap: VehicleSnapshot | None = None):
         armed = snap.armed if snap is not None else False
-        base_mode = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        # what ArduCopter sends in STABILIZE (GCS_MAVLINK_Copter::base_mode): stabilised, manual
+        # input, a custom mode; plus SAFETY_ARMED when armed (209 armed, 81 disarmed)
+        base_mode = (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+                     | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0))
         status = M.MAV_STATE_ACTIVE if armed else M.MAV_STATE_STANDBY
         return M.MAVLink_heartbeat_message(
             M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base_mode, self.custom_mode, status, 3
@@ -826,7 +919,7 @@ def _gps_raw_int(fix: GpsFix | None):
     vel = fix.ground_speed
     # eph/epv here are HDOP/VDOP x 100 (common.xml), not the accuracy in cm HIL_GPS carries;
     # the accuracies go in the MAVLink 2 extensions h_acc / v_acc (mm).
-    hdop = UINT16_UNKNOWN if math.isnan(fix.hdop) else min(int(round(fix.hdop * 100)), UINT16_UNKNOWN - 1)
+    hdop = w(g, "eph", fix.hdop)
     h_acc = 0 if math.isnan(fix.eph_m) else units.m_to_mm(fix.eph_m)
     v_acc = 0 if math.isnan(fix.epv_m) else units.m_to_mm(fix.epv_m)
     return M.MAVLink_gps_raw_int_message(

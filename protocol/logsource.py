@@ -39,6 +39,7 @@ import numpy as np
 from quadsitl.samples import BaroSample, GpsFix, ImuSample, MagSample, TruthState
 
 from protocol import hil, units
+from protocol.nmea import PairerConfig
 from protocol.tlog import NotATlogError, TlogReader
 
 DATAFLASH_HEAD = b"\xa3\x95"
@@ -267,6 +268,11 @@ def _param(params: dict, name, value) -> None:
         params[name] = float(value)
 
 
+UERE_M = PairerConfig().uere_m
+"""A log's GPS accuracy where it records only the HDOP (DataFlash GPS, GPS_RAW_INT without h_acc):
+``eph_m = hdop * UERE_M``, the NMEA path's assumption (protocol.nmea.PairerConfig)."""
+
+
 def _finite_vec(*xs) -> np.ndarray:
     return np.array([float(x) for x in xs], dtype=float)
 
@@ -365,10 +371,15 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
             t_s = tlog_s - offset_s
             vel = units.cms_to_mps(msg.vel) if msg.vel != 65535 else float("nan")
             cog = msg.cog * 0.01 if msg.cog != 65535 else 0.0
-            eph = units.accuracy_cm_to_m(msg.eph)
+            # GPS_RAW_INT's eph is HDOP x 100 (common.xml; ArduPilot sends its HDOP there); the
+            # accuracy is the MAVLink 2 h_acc (mm) when the autopilot fills it, else HDOP x UERE
+            # as on the NMEA path (which has only the HDOP too)
+            hdop = units.FIELDS["GPS_RAW_INT"]["eph"].from_wire(msg.eph)
+            h_acc_mm = getattr(msg, "h_acc", 0) or 0
+            eph = h_acc_mm / 1000.0 if h_acc_mm > 0 else hdop * UERE_M
             fix = _gps_fix(
                 t_s, msg.fix_type, units.e7_to_deg(msg.lat), units.e7_to_deg(msg.lon), units.mm_to_m(msg.alt),
-                vel, cog, float("nan"), eph, msg.satellites_visible, eph,
+                vel, cog, float("nan"), eph, msg.satellites_visible, hdop,
             )
             events.append(LogEvent(t_s, "gps", fix))
         else:
@@ -581,7 +592,7 @@ def _read_dataflash(path: str) -> SensorStream:
                         lat, lon = lat * 1e-7, lon * 1e-7
                     vz = float(m.VZ) if "VZ" in names else float("nan")
                     hdop = float(m.HDop)
-                    fix = _gps_fix(t_s, m.Status, lat, lon, float(m.Alt), float(m.Spd), float(m.GCrs), vz, hdop,
+                    fix = _gps_fix(t_s, m.Status, lat, lon, float(m.Alt), float(m.Spd), float(m.GCrs), vz, hdop * UERE_M,
                                    m.NSats, hdop)
                     if utc_date is None and fix.fix_type >= 3:
                         utc_date = _gps_utc(m)

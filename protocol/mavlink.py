@@ -150,15 +150,10 @@ class Decoder:
         left undecoded (for a recording, or to decode later). A datagram that does not split
         cleanly into whole packets goes through :meth:`decode_datagram` (everything decoded,
         the robust path). This keeps a lock-step hop from decoding what it does not read."""
-        packets = []
-        i, n = 0, len(data)
-        while i < n:
-            length = frame_length(data, i)
-            if length is None or i + length > n or data[i] != PROTOCOL_MARKER_V2:
-                return self.decode_datagram(data), []
-            packets.append(data[i:i + length])
-            i += length
-        self.stats.bytes_in += n
+        packets = split_packets(data)
+        if packets is None:
+            return self.decode_datagram(data), []
+        self.stats.bytes_in += len(data)
         out, rest = [], []
         for pkt in packets:
             msgid = pkt[7] | (pkt[8] << 8) | (pkt[9] << 16)
@@ -181,6 +176,20 @@ class Decoder:
         mav.buf_index = 0
         mav.expected_length = HEADER_LEN_V1 + CRC_LEN
         mav.have_prefix_error = False
+
+
+def split_packets(data: bytes) -> list[bytes] | None:
+    """The MAVLink 2 packets of one datagram, in wire order; ``None`` when it does not split
+    cleanly into whole packets (no check of CRCs: that is the decoder's)."""
+    packets = []
+    i, n = 0, len(data)
+    while i < n:
+        length = frame_length(data, i)
+        if length is None or i + length > n or data[i] != PROTOCOL_MARKER_V2:
+            return None
+        packets.append(data[i:i + length])
+        i += length
+    return packets
 
 
 def frame_length(buf, start: int = 0) -> int | None:

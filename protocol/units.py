@@ -134,19 +134,35 @@ def mg_to_mss(a_mg: int) -> float:
     return a_mg / MG_PER_MSS
 
 
-def accuracy_m_to_cm(acc_m: float) -> int:
-    """``eph``/``epv`` (m -> cm); NaN (unknown) -> 65535, and an accuracy that does not fit
-    below 65535 cm saturates at 65534 (it is still known to be bad)."""
-    if math.isnan(acc_m):
+def _uint16_x100(x: float, what: str) -> int:
+    """``x`` x 100 in a uint16 whose 65535 means unknown: NaN -> 65535, a value that does not
+    fit below it saturates at 65534 (it is still known to be bad)."""
+    if math.isnan(x):
         return UINT16_UNKNOWN
-    if acc_m < 0.0:
-        raise ValueError(f"eph/epv: expected an accuracy >= 0 m, got {acc_m}")
-    return min(_round(acc_m * 100.0), UINT16_UNKNOWN - 1)
+    if x < 0.0:
+        raise ValueError(f"eph/epv: expected {what} >= 0, got {x}")
+    return min(_round(x * 100.0), UINT16_UNKNOWN - 1)
+
+
+def accuracy_m_to_cm(acc_m: float) -> int:
+    """HIL_GPS ``eph``/``epv`` (m -> cm); NaN (unknown) -> 65535, saturating at 65534."""
+    return _uint16_x100(acc_m, "an accuracy in m")
 
 
 def accuracy_cm_to_m(acc_cm: int) -> float:
     """Inverse of :func:`accuracy_m_to_cm`; 65535 -> NaN."""
     return math.nan if acc_cm == UINT16_UNKNOWN else acc_cm / 100.0
+
+
+def dop_to_wire(dop: float) -> int:
+    """GPS_RAW_INT ``eph``/``epv``: a dilution of precision x 100 (common.xml); NaN (unknown)
+    -> 65535, saturating at 65534."""
+    return _uint16_x100(dop, "a dilution of precision")
+
+
+def dop_from_wire(dop_x100: int) -> float:
+    """Inverse of :func:`dop_to_wire`; 65535 -> NaN."""
+    return math.nan if dop_x100 == UINT16_UNKNOWN else dop_x100 / 100.0
 
 
 def course_rad_to_cdeg(course_rad: float | None) -> int:
@@ -250,6 +266,7 @@ LENGTH_M = Conversion("m", "m", identity, identity)
 SPEED_CMS = Conversion("cm/s", "m/s", mps_to_cms, cms_to_mps)
 SPEED_MS = Conversion("m/s", "m/s", identity, identity)
 ACCURACY_CM = Conversion(None, "m", accuracy_m_to_cm, accuracy_cm_to_m, doc_unit="cm")
+DOP_X100 = Conversion(None, "1", dop_to_wire, dop_from_wire, doc_unit="DOP x 100")
 COURSE_CDEG = Conversion("cdeg", "rad", course_rad_to_cdeg, cdeg_to_course_rad)
 HEADING_DEG = Conversion("deg", "rad", rad_to_heading_deg, lambda d: math.radians(d))
 ANGLE_RAD = Conversion("rad", "rad", identity, identity)
@@ -340,8 +357,8 @@ FIELDS: dict[str, dict[str, Conversion]] = {
         "lat": ANGLE_DEGE7,
         "lon": ANGLE_DEGE7,
         "alt": LENGTH_MM,
-        "eph": ACCURACY_CM,
-        "epv": ACCURACY_CM,
+        "eph": DOP_X100,  # HDOP x 100 (common.xml; ArduPilot sends its HDOP there), unlike HIL_GPS's cm
+        "epv": DOP_X100,  # VDOP x 100
         "vel": SPEED_CMS,
         "cog": COURSE_CDEG,
         "satellites_visible": COUNT,

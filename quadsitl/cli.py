@@ -136,7 +136,21 @@ def _progress_printer(total_s: float, enabled: bool):
     return show
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+class _Main(click.Group):
+    """The command group, completing its registration of ``quadsitl.commands.*`` when it is
+    used: a program that imports a command module first (``import quadsitl.commands.fly``)
+    imports this module from inside it, while that command is not defined yet."""
+
+    def list_commands(self, ctx):
+        _add_commands()
+        return super().list_commands(ctx)
+
+    def get_command(self, ctx, cmd_name):
+        _add_commands()
+        return super().get_command(ctx, cmd_name)
+
+
+@click.group(cls=_Main, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(package_name="quadsitl")
 def main():
     """quadsitl: a lock-stepped quadrotor software-in-the-loop bench for state estimation.
@@ -274,17 +288,25 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
         sys.exit(130)
 
 
+_REGISTERED: set = set()  # command modules whose command is in `main`
+
+
 def _add_commands() -> None:
+    """Register every ``quadsitl.commands.<module>.command``; a module still being imported (a
+    circular import from it) has no ``command`` yet and is taken at the next call."""
     import importlib
     import pkgutil
 
     import quadsitl.commands as pkg
 
     for info in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
+        if info.name in _REGISTERED:
+            continue
         mod = importlib.import_module(f"quadsitl.commands.{info.name}")
         cmd = getattr(mod, "command", None)
         if isinstance(cmd, click.Command):
             main.add_command(cmd)
+            _REGISTERED.add(info.name)
 
 
 _add_commands()

@@ -25,7 +25,9 @@ F32 = st.one_of(st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -1.0, 1.0, 
 U8 = st.integers(0, 255)
 NAMES = st.one_of(st.sampled_from([s.name for s in specs()]), st.binary(max_size=16))
 CMDS = st.sampled_from([M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAV_CMD_REQUEST_MESSAGE,
-                        M.MAV_CMD_GET_HOME_POSITION, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 0, 65535])
+                        M.MAV_CMD_GET_HOME_POSITION, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, M.MAV_CMD_DO_SET_MODE,
+                        M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 65535])
+U32 = st.integers(0, 2**32 - 1)
 
 
 def _name(n):
@@ -45,7 +47,10 @@ request = st.one_of(
               st.lists(F32, min_size=5, max_size=5)),
     st.builds(lambda p: M.MAVLink_file_transfer_protocol_message(0, 1, 1, list(p.ljust(251, b"\0"))),
               st.binary(max_size=251)),
-    st.just(M.MAVLink_mission_request_list_message(1, 1, 0)),
+    st.builds(lambda t: M.MAVLink_mission_request_list_message(1, 1, t), U8),
+    st.builds(lambda n, t: M.MAVLink_mission_count_message(1, 1, n, t), st.integers(0, 65535), U8),
+    st.builds(lambda t: M.MAVLink_mission_clear_all_message(1, 1, t), U8),
+    st.builds(lambda b, c: M.MAVLink_set_mode_message(1, b, c), U8, U32),
     st.just(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)),
 )
 
@@ -143,7 +148,8 @@ def test_a_compass_dec_set_from_the_ground_station_turns_no_heading_at_once():
 
     for _ in range(250):
         before = step()
-    bridge.face.params.set("COMPASS_DEC", 12.5)
+    # radians, as ArduPilot's COMPASS_DEC
+    assert bridge.face.params.set("COMPASS_DEC", math.radians(12.5)) == "accepted"
     after = step()  # the set is applied at the start of this frame
     assert core.declination_source == "parameter" and math.degrees(core.declination_rad) == pytest.approx(12.5)
     # one 4 ms frame of DCM's heading correction at most (kp_yaw 0.2 /s of a 10 deg error: 0.008

@@ -191,7 +191,8 @@ def test_heartbeat_sys_status_and_position_fields():
     msgs = {m.get_type(): m for m in gcs.decode(face.tick(0.0, snap()))}
     hb = msgs["HEARTBEAT"]
     assert hb.type == M.MAV_TYPE_QUADROTOR and hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
-    assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and hb.system_status == M.MAV_STATE_ACTIVE
+    # ArduCopter armed in STABILIZE: custom mode + stabilize + manual input + armed = 209
+    assert hb.base_mode == 209 and hb.custom_mode == 0 and hb.system_status == M.MAV_STATE_ACTIVE
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
     ss = msgs["SYS_STATUS"]
     assert ss.onboard_control_sensors_health & GEOFENCE_BIT  # else MAVProxy says "fence breach"
@@ -217,6 +218,10 @@ def test_autopilot_version_home_and_unsupported():
     assert [m.get_type() for m in r] == ["COMMAND_ACK", "AUTOPILOT_VERSION"]
     av = r[1]
     assert av.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    # parameters are C casts to float: PARAM_ENCODE_C_CAST (common.xml: one of the two encodings
+    # "should be set if the parameter protocol is supported"), and the deprecated PARAM_FLOAT
+    assert av.capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    assert not av.capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
     assert av.capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     assert not av.capabilities & M.MAV_PROTOCOL_CAPABILITY_FTP  # we NAK FTP: do not claim it
     assert av.flight_sw_version >> 8 == (0 << 16) | (1 << 8) | 0
@@ -224,7 +229,7 @@ def test_autopilot_version_home_and_unsupported():
         1, 1, M.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0)), 0))
     assert r[1].get_type() == "HOME_POSITION" and r[1].latitude == 442200000 and r[1].altitude == 30000
     r = gcs.decode(face.handle(gcs.msg(M.MAVLink_command_long_message(
-        1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)), 0))
+        1, 1, M.MAV_CMD_DO_SET_SERVO, 0, 1, 1500, 0, 0, 0, 0, 0)), 0))
     assert r[0].result == M.MAV_RESULT_UNSUPPORTED and r[0].target_system == GCS_SYS
     # addressed to another system: silence
     assert face.handle(gcs.msg(M.MAVLink_command_long_message(
@@ -275,3 +280,90 @@ def test_signing_accepts_signed_ignores_unsigned_and_wrong_key():
     face.params.set("AHRS_RP_P", 0.3)
     assert face.handle(Decoder().feed(pkt)[0], 0) == [] and face.params["AHRS_RP_P"] == np.float32(0.3)
     assert face.stats.signing_bad == 2
+
+
+def _command(face, gcs, command, *params):
+    p = list(params) + [0.0] * (7 - len(params))
+    return gcs.decode(face.handle(gcs.msg(M.MAVLink_command_long_message(1, 1, command, 0, *p)), 0))
+
+
+def test_mode_and_arming_are_answered_as_the_vehicle_stands():
+    face, gcs, _, _ = face_and_gcs()
+    # before the first snapshot the vehicle is disarmed (the heartbeat says STANDBY)
+    assert _command(face, gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0].result == M.MAV_RESULT_DENIED
+    face.tick(0.0, snap())
+    flag = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    # the one mode there is (STABILIZE, 0) is accepted; another (LOITER, 5) cannot be entered
+    assert _command(face, gcs, M.MAV_CMD_DO_SET_MODE, flag, 0)[0].result == M.MAV_RESULT_ACCEPTED
+    assert _command(face, gcs, M.MAV_CMD_DO_SET_MODE, flag, 5)[0].result == M.MAV_RESULT_FAILED
+    assert _command(face, gcs, M.MAV_CMD_DO_SET_MODE, flag, math.nan)[0].result == M.MAV_RESULT_FAILED
+    # the deprecated SET_MODE message is acknowledged as ArduPilot does: COMMAND_ACK, command 11
+    for mode, result in ((0, M.MAV_RESULT_ACCEPTED), (5, M.MAV_RESULT_FAILED)):
+        r = gcs.decode(face.handle(gcs.msg(M.MAVLink_set_mode_message(1, flag, mode)), 0))
+        assert [(m.get_type(), m.command, m.result) for m in r] == [("COMMAND_ACK", M.MAVLINK_MSG_ID_SET_MODE, result)]
+    assert face.handle(gcs.msg(M.MAVLink_set_mode_message(7, flag, 0)), 0) == []  # another system's
+    # armed while it flies: arming is what holds (accepted), disarming is not ours to do
+    assert _command(face, gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0].result == M.MAV_RESULT_ACCEPTED
+    assert _command(face, gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 0)[0].result == M.MAV_RESULT_DENIED
+    assert face.stats.mode_requests == 5 and face.stats.arming_requests == 3
+
+
+def test_get_message_interval_speaks_for_every_message():
+    face, gcs, _, _ = face_and_gcs()
+
+    def interval(msg_id):
+        r = _command(face, gcs, M.MAV_CMD_GET_MESSAGE_INTERVAL, msg_id)
+        assert r[0].result == M.MAV_RESULT_ACCEPTED
+        assert r[1].get_type() == "MESSAGE_INTERVAL" and r[1].message_id == msg_id
+        return r[1].interval_us
+
+    assert interval(M.MAVLINK_MSG_ID_HEARTBEAT) == 1_000_000  # 1 Hz, always
+    assert interval(M.MAVLINK_MSG_ID_ATTITUDE) == 100_000  # the 10 Hz default
+    face.set_rate("VFR_HUD", 0.0)
+    assert interval(M.MAVLINK_MSG_ID_VFR_HUD) == -1  # common.xml: -1 = disabled
+    assert interval(M.MAVLINK_MSG_ID_RAW_IMU) == 0  # 0 = not available: no raw sensors here
+    # not a message of the dialect at all: denied
+    assert _command(face, gcs, M.MAV_CMD_GET_MESSAGE_INTERVAL, 65000)[0].result == M.MAV_RESULT_DENIED
+
+
+def test_missions_are_answered_for_a_vehicle_that_stores_none():
+    face, gcs, _, _ = face_and_gcs()
+
+    def send(msg):
+        return gcs.decode(face.handle(gcs.msg(msg), 0))
+
+    for kind in (M.MAV_MISSION_TYPE_MISSION, M.MAV_MISSION_TYPE_FENCE, M.MAV_MISSION_TYPE_RALLY):
+        r = send(M.MAVLink_mission_request_list_message(1, 1, kind))
+        assert [(m.get_type(), m.count, m.mission_type) for m in r] == [("MISSION_COUNT", 0, kind)]
+        assert r[0].target_system == GCS_SYS and r[0].target_component == GCS_COMP
+        # an empty upload is what we hold: accepted; a real one is refused before its first item
+        r = send(M.MAVLink_mission_count_message(1, 1, 0, kind))
+        assert [(m.get_type(), m.type, m.mission_type) for m in r] == [("MISSION_ACK", M.MAV_MISSION_ACCEPTED, kind)]
+        r = send(M.MAVLink_mission_count_message(1, 1, 3, kind))
+        assert [(m.get_type(), m.type) for m in r] == [("MISSION_ACK", M.MAV_MISSION_NO_SPACE)]
+    # MAV_MISSION_TYPE_ALL is for MISSION_CLEAR_ALL only (common.xml)
+    r = send(M.MAVLink_mission_request_list_message(1, 1, M.MAV_MISSION_TYPE_ALL))
+    assert [(m.get_type(), m.type) for m in r] == [("MISSION_ACK", M.MAV_MISSION_UNSUPPORTED)]
+    r = send(M.MAVLink_mission_clear_all_message(1, 1, M.MAV_MISSION_TYPE_ALL))
+    assert [(m.get_type(), m.type, m.mission_type) for m in r] == [
+        ("MISSION_ACK", M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_ALL)]
+    assert send(M.MAVLink_mission_clear_all_message(1, 1, 7))[0].type == M.MAV_MISSION_UNSUPPORTED
+    assert face.handle(gcs.msg(M.MAVLink_mission_clear_all_message(7, 1, 0)), 0) == []  # another system's
+
+
+def test_a_value_the_owner_refuses_is_answered_with_the_value_in_force():
+    changes = []
+    table = ParamTable(specs(), on_change=lambda n, v: changes.append((n, v)),
+                       validate=lambda n, v: not (n == "AHRS_PRIMARY" and v == 3))
+    face = VehicleFace(params=table)
+    gcs = Gcs()
+    r = gcs.decode(face.handle(gcs.msg(M.MAVLink_param_set_message(1, 1, b"AHRS_PRIMARY", 3.0, M.MAV_PARAM_TYPE_REAL32)), 0))
+    assert [(m.param_id, m.param_value) for m in r] == [("AHRS_PRIMARY", 0.0)]
+    assert table.rejected[SetResult.REFUSED] == 1 and changes == []
+    r = gcs.decode(face.handle(gcs.msg(M.MAVLink_param_set_message(1, 1, b"AHRS_PRIMARY", 2.0, M.MAV_PARAM_TYPE_REAL32)), 0))
+    assert [(m.param_id, m.param_value) for m in r] == [("AHRS_PRIMARY", 2.0)] and changes == [("AHRS_PRIMARY", 2)]
+    # an owner that had to undo a change puts the value back and announces it
+    table.restore("AHRS_PRIMARY", 1)
+    r = gcs.decode([face.param_value_packet("AHRS_PRIMARY")])
+    assert [(m.param_id, m.param_value, m.param_index) for m in r] == [("AHRS_PRIMARY", 1.0, 0)]
+    assert changes == [("AHRS_PRIMARY", 2)]  # a restore is no change request

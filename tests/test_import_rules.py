@@ -213,3 +213,23 @@ def test_the_simulator_reads_no_wall_clock():
     # sitl holds "the deterministic clock": time is a frame count, never the machine's clock
     # (scenario files are sitl's one I/O, so only the clock is checked here)
     _none(_offences("sitl", lambda imp: _top(imp) in CLOCK))
+
+
+def test_the_command_line_is_whole_whatever_was_imported_first():
+    # a program (or a test module) that imports a command module before quadsitl.cli imports
+    # the cli from inside it, while that command is not defined yet: the group used to miss
+    # `fly` and `estimate` for the rest of the process ("No such command 'fly'")
+    import subprocess
+    import sys
+
+    code = ("import quadsitl.commands.fly\n"
+            "from click.testing import CliRunner\n"
+            "from quadsitl.cli import main\n"
+            "r = CliRunner().invoke(main, ['--help'])\n"
+            "print(sorted(main.list_commands(None)))\n"
+            "print(CliRunner().invoke(main, ['fly', '--duration', 'nan']).output)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    names = eval(res.stdout.splitlines()[0])  # noqa: S307 - our own printed list
+    assert {"fly", "estimate", "sim", "replay", "report", "compass-cal"} <= set(names)
+    assert "is not a finite number" in res.stdout

@@ -130,6 +130,24 @@ def test_other_filters_ride_in_the_next_answer():
     assert en.stats.duplicates == 1
 
 
+def test_a_resent_first_frame_is_answered_from_the_cache():
+    """Frame 0 carries the reset bit. A resend of it (the estimator was slow to answer its first
+    frame, as it is while it warms up) used to re-initialise the core and encode the answer
+    again under new sequence numbers: the simulator's recording then skipped 16 of component
+    1's. The same bytes again are a resend, answered from the cache, bit for bit."""
+    sim = Simulation(scenario(duration=0.1))
+    sn = SimNode(sim)
+    en = EstimateNode(EstimatorCore(CoreConfig(attitude=("dcm",), declination_deg=2.5)), None)
+    frame0 = sn._encode_frame(sim.sense())[0]
+    first = en.handle_datagram(frame0)
+    en.finish_frame()
+    cached = en._last_answer
+    for _ in range(3):
+        assert en.handle_datagram(frame0) == cached
+    assert en.stats.duplicates == 3 and en.stats.resets == 1 and en.stats.frames == 1
+    assert cached.startswith(first)
+
+
 def test_restarted_estimator_resynchronises():
     """The sim restarts (a new run sends the reset bit on its first frame): the estimator must
     re-initialise instead of answering stale frames, and the second run answers every frame."""
@@ -219,6 +237,18 @@ def test_fly_json_has_the_documented_shape(tmp_path):
         assert np.isfinite(m[key])
     assert m["sim_time_s"] == pytest.approx(8.0)
     assert (tmp_path / "f.tlog").stat().st_size > 0
+    # the answers are recorded in wire order: pymavlink's own reader, which checks every sender's
+    # sequence numbers, counts no loss (it counted 96 % when the sim wrote the packets it had
+    # decoded before the ones it had not)
+    from pymavlink import mavutil
+
+    # (the plain file reader: on this file mavlink_connection's memory-mapped reader counts one
+    # message per sender more than it returns, 7 in all, and a few hundred "lost" with them)
+    log = mavutil.mavlogfile(str(tmp_path / "f.tlog"))
+    n = 0
+    while log.recv_msg() is not None:
+        n += 1
+    assert n > 8 * 250 * 5 and log.mav_count == n and log.mav_loss == 0
 
 
 def test_estimate_port_in_use_and_bad_filter_names_are_clear_errors():
@@ -358,3 +388,36 @@ def test_an_estimator_gone_at_the_end_does_not_fail_the_flight():
     assert stats.frames == sc.n_frames and stats.last_frame_uncollected
     assert len(node.answers.attitude[1]) == sc.n_frames  # every primary answer is there
     assert len(node.answers.attitude[204]) == sc.n_frames - 1  # the last frame's Ferrarese is not
+
+
+def test_the_estimator_records_its_two_links_apart(tmp_path):
+    """`estimate --tlog` holds the sensor link only; `--gcs-tlog` the ground-station link. Both
+    use system 1, component 1 with a sequence counter per link (as an autopilot keeps one per
+    channel), so one file of both would read as loss and carry two GLOBAL_POSITION_INT streams."""
+    from pymavlink import mavutil
+
+    from quadsitl.commands.fly import free_udp_port, start_estimator, stop_process
+
+    port, gcs_port = free_udp_port(), free_udp_port()
+    sensor_tlog, gcs_tlog = tmp_path / "est.tlog", tmp_path / "gcs.tlog"
+    est = start_estimator(port, "dcm", "kalman", "auto", False, gcs=(f"udpout:127.0.0.1:{gcs_port}",),
+                          extra=("--tlog", str(sensor_tlog), "--gcs-tlog", str(gcs_tlog)))
+    try:
+        subprocess.run([sys.executable, "-m", "quadsitl.cli", "sim", "--scenario", "hover", "--duration", "4",
+                        "--estimator", f"udp:127.0.0.1:{port}", "--quiet"], check=True, capture_output=True,
+                       timeout=120)
+    finally:
+        stop_process(est)
+
+    def read(path):
+        log = mavutil.mavlogfile(str(path))
+        kinds = {}
+        while (m := log.recv_msg()) is not None:
+            kinds[m.get_type()] = kinds.get(m.get_type(), 0) + 1
+        return kinds, log.mav_loss
+
+    sensor, sensor_loss = read(sensor_tlog)
+    gcs, gcs_loss = read(gcs_tlog)
+    assert sensor["HIL_SENSOR"] == 1000 and "HEARTBEAT" not in sensor and sensor_loss == 0
+    # the face's own: heartbeats at 1 Hz of wall time, its streams; nothing of the sensor link
+    assert gcs.get("HEARTBEAT", 0) >= 1 and "ATTITUDE" in gcs and "HIL_SENSOR" not in gcs and gcs_loss == 0

@@ -52,6 +52,30 @@ def test_dataflash_units_and_frame():
     assert np.all(np.abs(ref[:2]) < np.radians(10))  # ATT in rad after conversion
 
 
+def test_gps_dilution_and_accuracy_are_read_apart():
+    # GPS_RAW_INT eph is HDOP x 100 (common.xml; ArduPilot fills it with its HDOP): the fix's
+    # hdop is eph / 100, and with no h_acc its accuracy is hdop x the NMEA path's 2 m UERE
+    from pymavlink import mavutil
+
+    from protocol.logsource import UERE_M
+
+    path = _real("ardusub_small.tlog")
+    raw = mavutil.mavlogfile(path)
+    first = None
+    while (m := raw.recv_match(type="GPS_RAW_INT")) is not None:
+        if m.fix_type >= 3 and m.eph != 65535:
+            first = m
+            break
+    assert first is not None and first.h_acc == 0
+    fixes = [e.sample for e in open_log(path).of_kind("gps") if e.sample.fix_type >= 3 and np.isfinite(e.sample.hdop)]
+    assert fixes[0].hdop == pytest.approx(first.eph / 100.0)
+    assert fixes[0].eph_m == pytest.approx(first.eph / 100.0 * UERE_M) and UERE_M == 2.0
+    # DataFlash GPS records HDop itself
+    log = open_log(_real("dronekit_la_log171.bin"))
+    fix = next(e.sample for e in log.of_kind("gps") if e.sample.fix_type >= 3)
+    assert 0.5 < fix.hdop < 10 and fix.eph_m == pytest.approx(fix.hdop * UERE_M)
+
+
 def test_dataflash_other_versions_read():
     for name in ("erle_pxf_plane_329.BIN", "ardusub_small.BIN"):
         s = open_log(_real(name))

@@ -33,8 +33,8 @@ UNDECLARED = {
     ("HIL_GPS", "eph"): "cm",
     ("HIL_GPS", "epv"): "cm",
     ("HIL_GPS", "satellites_visible"): "count",
-    ("GPS_RAW_INT", "eph"): "cm",
-    ("GPS_RAW_INT", "epv"): "cm",
+    ("GPS_RAW_INT", "eph"): "DOP x 100",
+    ("GPS_RAW_INT", "epv"): "DOP x 100",
     ("GPS_RAW_INT", "satellites_visible"): "count",
     ("HIL_STATE_QUATERNION", "attitude_quaternion"): "1",
     **{("ATTITUDE_QUATERNION", f"q{i}"): "1" for i in range(1, 5)},
@@ -131,6 +131,18 @@ def test_accuracy_is_in_cm_not_m():
     assert units.accuracy_m_to_cm(1e6) == 65534  # huge but known: saturates below "unknown"
     with pytest.raises(ValueError, match="eph/epv"):
         units.accuracy_m_to_cm(-1.0)
+
+
+def test_gps_raw_int_carries_dilution_not_accuracy():
+    # common.xml: GPS_RAW_INT eph is HDOP x 100 (unitless), which ArduPilot sends; HIL_GPS's
+    # eph is our accuracy in cm (docs/protocol.md): the same field name, two meanings
+    raw = units.FIELDS["GPS_RAW_INT"]["eph"]
+    assert raw.to_wire(1.21) == 121 and raw.from_wire(121) == 1.21
+    assert raw.to_wire(math.nan) == units.UINT16_UNKNOWN and math.isnan(raw.from_wire(65535))
+    assert raw.to_wire(1e6) == 65534
+    with pytest.raises(ValueError, match="dilution"):
+        raw.to_wire(-0.5)
+    assert units.FIELDS["HIL_GPS"]["eph"].to_wire(1.21) == 121  # 1.21 m, in cm
 
 
 def test_course_centidegrees_round_and_wrap():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -157,6 +158,9 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
 @core_options
 @click.option("--tlog", "tlog_path", type=click.Path(dir_okay=False), default=None,
               help="Record the sensor link (frames in, answers out) to this .tlog.")
+@click.option("--gcs-tlog", "gcs_tlog_path", type=click.Path(dir_okay=False), default=None,
+              help="Record the ground-station link(s) (what the ground station sent, what the vehicle "
+                   "answered and streamed) to this .tlog, stamped with the simulated time of the last frame.")
 @click.option("--gcs", "gcs", multiple=True, default=("udpout:127.0.0.1:14550",), show_default=True,
               help="Ground-station link(s), repeatable: the node looks like an ArduPilot copter there "
                    "(HEARTBEAT, streams, parameters). 'none' for no ground-station link.")
@@ -170,7 +174,7 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
 @click.option("--idle-exit", type=Finite(min=0.0, min_open=True), default=None,
               help="Exit after this many wall-clock seconds without a frame (> 0; default: run until stopped).")
 def command(listen, attitude, position, declination, gps_accel, params_files, tuning, gyro_cal_s, compass_offsets,
-            gps_delay_s, tlog_path, gcs, signing_key, gps_serial, baud, idle_exit):
+            gps_delay_s, tlog_path, gcs_tlog_path, gcs, signing_key, gps_serial, baud, idle_exit):
     """Run the thesis filters on HIL_SENSOR / HIL_GPS and answer every frame.
 
     The answer (primary ATTITUDE_QUATERNION + ATTITUDE + LOCAL_POSITION_NED, component 1) is the
@@ -184,6 +188,11 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
     cfg = build_core_config(attitude, position, declination, gps_accel, params_files, tuning, gyro_cal_s,
                             compass_offsets, gps_delay_s)
     check_output_file(tlog_path, "--tlog", "estimate")
+    check_output_file(gcs_tlog_path, "--gcs-tlog", "estimate")
+    if tlog_path and gcs_tlog_path and os.path.abspath(tlog_path) == os.path.abspath(gcs_tlog_path):
+        click.echo("quadsitl estimate: --gcs-tlog: expected another file than --tlog (the two links keep "
+                   f"separate recordings), got {gcs_tlog_path} for both", err=True)
+        sys.exit(2)
     if listen.startswith("udpout:"):
         click.echo(f"quadsitl estimate: --listen {listen}: the estimator listens: give udp:HOST:PORT (or "
                    "udpin:HOST:PORT), the address to bind; the simulator sends there", err=True)
@@ -214,6 +223,8 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
         ignored.append("--signing-key (no ground-station link: --gcs none)")
     if "none" in gcs and gcs_links:
         ignored.append("--gcs none (other --gcs links given: those are used)")
+    if gcs_tlog_path and not gcs_links:
+        ignored.append("--gcs-tlog (no ground-station link: --gcs none)")
     if not gps_serial and _given("baud"):
         ignored.append("--baud (it is the rate of --gps-serial, not given)")
     for what in ignored:
@@ -232,7 +243,12 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
             except ValueError as exc:
                 click.echo(f"quadsitl estimate: --signing-key: {exc}", err=True)
                 sys.exit(2)
-        face = GcsBridge(gcs_links, signing=signing)
+        gcs_tlog = None
+        if gcs_tlog_path:
+            from protocol.tlog import TlogWriter
+
+            gcs_tlog = TlogWriter(gcs_tlog_path)
+        face = GcsBridge(gcs_links, signing=signing, tlog=gcs_tlog)
     gps_in = None
     if gps_serial:
         from protocol.serial_link import SerialLinkError
@@ -259,6 +275,8 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
     finally:
         if tlog is not None:
             tlog.close()
+        if face is not None and face.tlog is not None:
+            face.tlog.close()
         link.close()
         for g in gcs_links:
             g.close()

@@ -58,6 +58,7 @@ class EstimateNode:
         self._decoder = Decoder()
         self._last_usec = None
         self._last_answer = b""
+        self._last_datagram = b""  # the sensor datagram _last_answer answers
         self._deferred = b""  # the other filters' packets of the last frame, for the next answer
         self._pending = None  # (output, time_usec) whose other filters have not run yet
         self.last_output = None
@@ -105,9 +106,18 @@ class EstimateNode:
 
     def handle_datagram(self, data: bytes) -> bytes | None:
         """Decode what the estimator reads (HIL_SENSOR, HIL_GPS; the truth and anything else
-        stay raw, for the tlog) and process the frame."""
+        stay raw, for the tlog) and process the frame. A datagram equal to the last one is the
+        simulator resending it: answered from the cache, also when it carries the reset bit
+        (frame 0 does: re-initialising on each resend would re-encode the answer under new
+        sequence numbers, and the recording would miss the ones the simulator dropped)."""
+        if data and data == self._last_datagram and self._last_answer:
+            self.stats.duplicates += 1
+            return self._last_answer
         msgs, rest = self._decoder.decode_selected(data, _wanted)
-        return self.handle_frame(msgs, rest)
+        answer = self.handle_frame(msgs, rest)
+        if answer is not None:
+            self._last_datagram = data
+        return answer
 
     def handle_frame(self, msgs, raw=()) -> bytes | None:
         """Process one sensor datagram's messages (``raw``: its packets left undecoded, recorded

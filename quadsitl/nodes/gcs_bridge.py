@@ -74,12 +74,14 @@ def param_specs(node) -> list:
     specs = [
         ParamSpec("AHRS_PRIMARY", PRIMARY_CODES[node.primary], M.MAV_PARAM_TYPE_INT8, 0, 3,
                   "primary attitude filter: 0 dcm, 1 madgwick, 2 suh, 3 ferrarese (must be running)"),
-        ParamSpec("COMPASS_DEC", math.degrees(core.declination_rad), M.MAV_PARAM_TYPE_REAL32, -180, 180,
-                  "magnetic declination in force, deg (automatic from IGRF unless fixed)"),
+        # radians, as ArduPilot's COMPASS_DEC (AP_Compass: @Units rad, @Range -3.142 3.142)
+        ParamSpec("COMPASS_DEC", float(core.declination_rad), M.MAV_PARAM_TYPE_REAL32, -math.pi, math.pi,
+                  "magnetic declination in force, rad, east positive (automatic from IGRF unless fixed)"),
     ]
     ofs = -core.mag_offsets_b / T_PER_MGAUSS  # ArduPilot: milligauss, ADDED to the raw reading
     for axis, v in zip("XYZ", ofs):
-        specs.append(ParamSpec(f"COMPASS_OFS_{axis}", float(v), M.MAV_PARAM_TYPE_REAL32, -COMPASS_OFS_MAX_MG,
+        # + 0.0: no -0.0 on the wire for a zero offset
+        specs.append(ParamSpec(f"COMPASS_OFS_{axis}", float(v) + 0.0, M.MAV_PARAM_TYPE_REAL32, -COMPASS_OFS_MAX_MG,
                                COMPASS_OFS_MAX_MG, f"compass {axis.lower()} offset, mG, added to the raw reading "
                                "(set: the calibration restarts from it; docs/compass_cal.md)"))
     for gcs_name, (filt, fld, lo, hi, desc) in GAINS.items():
@@ -93,8 +95,13 @@ class GcsBridge:
     """Owns the GCS links and the face; the estimator node calls :meth:`after_frame` after each
     answered frame and :meth:`poll` whenever it is idle."""
 
-    def __init__(self, links, signing=None, clock=time.monotonic):
+    def __init__(self, links, signing=None, clock=time.monotonic, tlog=None):
         self.links = list(links)
+        # the ground-station link's own recording (`estimate --gcs-tlog`): not the sensor link's
+        # tlog, where the face's packets would share system 1, component 1 with the lock-step
+        # answers under another sequence counter (mavlogdump would count the interleaving as
+        # loss) and a GLOBAL_POSITION_INT stream of its own
+        self.tlog = tlog
         self.signing = signing
         self.clock = clock
         self.t0 = clock()
@@ -106,9 +113,34 @@ class GcsBridge:
 
     def _ensure_face(self, node):
         if self.face is None:
-            table = ParamTable(param_specs(node), on_change=lambda n, v: self.pending.append((n, v)))
+            table = ParamTable(param_specs(node), on_change=lambda n, v: self.pending.append((n, v)),
+                               validate=lambda n, v: self._acceptable(node, n, v))
             self.face = VehicleFace(params=table, signing=self.signing)
         return self.face
+
+    @staticmethod
+    def _acceptable(node, name: str, value: float) -> bool:
+        """What the running core can take, asked before the PARAM_SET is answered: the primary
+        must be a running filter, and a gain must pass its filter's own parameter checks."""
+        core = node.core
+        if name == "AHRS_PRIMARY":
+            return [k for k, v in PRIMARY_CODES.items() if v == int(value)][0] in core.filters
+        if name in GAINS:
+            filt, fld, *_ = GAINS[name]
+            try:
+                dataclasses.replace(core.filters[filt].params, **{fld: float(value)})
+            except (ValueError, TypeError):
+                return False
+        return True
+
+    def _undo(self, name: str, value: float) -> None:
+        """A set the face accepted but the core could not apply: the value in force goes back
+        into the table and out on every link, so no ground station keeps the refused one."""
+        self.refused += 1
+        self.face.params.restore(name, value)
+        packet = self.face.param_value_packet(name)
+        for link in self.links:
+            link.send(packet)
 
     def apply_pending(self, node) -> None:
         """Apply queued PARAM_SETs to the node's core (called at the start of a frame); one that
@@ -128,12 +160,11 @@ class GcsBridge:
                 node.primary = want
                 self.applied += 1
             else:
-                self.refused += 1  # not running: keep the one in force
-                self.face.params.set("AHRS_PRIMARY", PRIMARY_CODES[node.primary])
+                self._undo("AHRS_PRIMARY", PRIMARY_CODES[node.primary])  # not running: keep the one in force
         elif name == "COMPASS_DEC":
             # as ArduPilot's DCM takes a new declination: no jump, the compass turns the
             # headings onto it at each filter's gain
-            core.set_declination(math.radians(value), "parameter")
+            core.set_declination(float(value), "parameter")
             self.applied += 1
         elif name.startswith("COMPASS_OFS_"):
             ofs_mg = [float(self.face.params[f"COMPASS_OFS_{a}"]) for a in "XYZ"]
@@ -144,9 +175,8 @@ class GcsBridge:
             f = core.filters[filt]
             try:
                 params = dataclasses.replace(f.params, **{fld: float(value)})
-            except ValueError:
-                self.refused += 1
-                self.face.params.set(name, float(getattr(f.params, fld)))
+            except (ValueError, TypeError):
+                self._undo(name, float(getattr(f.params, fld)))
                 return
             core.filters[filt] = retuned(f, params)
             self.applied += 1
@@ -168,9 +198,8 @@ class GcsBridge:
     def _exchange(self, node, snapshot) -> None:
         face = self._ensure_face(node)
         now = self.clock() - self.t0
-        # the ground-station link goes into the node's tlog too, stamped with the simulated
-        # time of the last frame (so the file stays on one clock)
-        tlog = node.tlog
+        # stamped with the simulated time of the last frame (the sensor link's clock)
+        tlog = self.tlog
         t_us = node.last_time_usec or 0
         for link in self.links:
             while True:

@@ -16,7 +16,7 @@ import numpy as np
 
 from protocol import hil
 from quadsitl.frames import geodetic_to_ned
-from protocol.mavlink import Decoder, dialect, encode, make_mav
+from protocol.mavlink import Decoder, dialect, encode, make_mav, split_packets
 from quadsitl.samples import Estimate
 
 SIM_SYSTEM_ID = 1
@@ -140,6 +140,7 @@ class SimNode:
         self.control_source = control_source
         self.mav = make_mav(SIM_SYSTEM_ID, SIM_COMPONENT_ID)
         self._decoder = Decoder()
+        self._answer_datagram = b""  # the datagram the last answer came in (wire order, for the tlog)
         self.stats = SimRunStats()
         self.answers = AnswerLog() if record_answers else None
         self.progress = progress
@@ -186,6 +187,7 @@ class SimNode:
                     if m.get_type() == "ATTITUDE_QUATERNION" and m.get_srcComponent() == 1:
                         if m.time_boot_ms == want_ms:
                             self.stats.answers += 1
+                            self._answer_datagram = data
                             return got, rest
                         self.stats.stale_answers += 1
                 if time.monotonic() < deadline:
@@ -234,9 +236,12 @@ class SimNode:
             self.answers.add(frame_index, answer)
             self.answers.add_raw(frame_index, rest)
         if self.tlog is not None:
-            for m in answer:
-                self.tlog.write(t_us, m.get_msgbuf())
-            for p in rest:
+            # in wire order (the decoded packets and the raw ones interleave there): a reader
+            # checks each sender's sequence numbers, and mavlogdump counts a reordering as loss
+            wire = split_packets(self._answer_datagram) if answer and self._answer_datagram else None
+            if wire is None:
+                wire = [m.get_msgbuf() for m in answer] + list(rest)
+            for p in wire:
                 self.tlog.write(t_us, p)
 
     def _collect_last(self, datagram: bytes, t_us: int, frame_index: int, answered: set) -> None:

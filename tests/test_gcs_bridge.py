@@ -1,0 +1,112 @@
+"""The estimator node's ground-station bridge with a real core: the parameter table speaks
+ArduPilot's units, a set the core cannot take is refused in the PARAM_VALUE answer itself, and a
+change the core had to undo is announced (a ground station never keeps a value the vehicle does
+not hold). A pymavlink 'GCS' (tests/test_gcs.py) encodes and decodes independently."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from protocol.gcs import M, SetResult
+from quadsitl.estimation import CoreConfig, EstimatorCore
+from quadsitl.nodes.estimate_node import EstimateNode
+from quadsitl.nodes.gcs_bridge import GcsBridge
+from quadsitl.nodes.sim_node import SimNode
+from sitl.scenario import load_scenario
+from sitl.simulation import Simulation
+
+from test_gcs import Gcs
+
+
+class _Link:
+    """A ground-station link that keeps what the bridge sends and hands it queued messages."""
+
+    def __init__(self):
+        self.sent: list[bytes] = []
+        self.inbox: list = []
+
+    def send(self, data: bytes) -> None:
+        self.sent.append(data)
+
+    def recv_messages(self, timeout_s):
+        msgs, self.inbox = self.inbox, []
+        return msgs
+
+
+def _flying(attitude=("dcm", "madgwick"), frames=5):
+    core = EstimatorCore(CoreConfig(attitude=attitude, declination_deg=2.5))
+    link = _Link()
+    bridge = GcsBridge([link])
+    node = EstimateNode(core, None, face=bridge)
+    sim = Simulation(load_scenario("hover").replace(duration_s=3.0))
+    sn = SimNode(sim)
+
+    def step():
+        node.answer(sn._encode_frame(sim.sense())[0])
+        bridge.after_frame(node)
+        sim.advance(None)
+
+    for _ in range(frames):
+        step()
+    return core, node, bridge, link, step
+
+
+def _param_values(gcs, packets):
+    return [(m.param_id, m.param_value) for m in gcs.decode(packets) if m.get_type() == "PARAM_VALUE"]
+
+
+def test_compass_dec_is_in_radians_as_ardupilot_s():
+    core, node, bridge, link, step = _flying()
+    table = bridge.face.params
+    # AP_Compass declares COMPASS_DEC in rad, range -3.142..3.142; 2.5 deg is 0.0436 rad
+    assert table["COMPASS_DEC"] == pytest.approx(math.radians(2.5), abs=1e-7)
+    assert (table.spec("COMPASS_DEC").min, table.spec("COMPASS_DEC").max) == (-math.pi, math.pi)
+    # a degrees-sized value is out of range, refused with the value in force
+    assert table.set("COMPASS_DEC", 12.5) == SetResult.OUT_OF_RANGE
+    assert table.set("COMPASS_DEC", 0.2) == SetResult.ACCEPTED
+    step()
+    assert core.declination_rad == pytest.approx(0.2, abs=1e-7) and core.declination_source == "parameter"
+
+
+def test_a_primary_that_is_not_running_is_refused_in_the_answer():
+    core, node, bridge, link, step = _flying(attitude=("dcm", "madgwick"))
+    gcs = Gcs()
+    link.inbox.append(gcs.msg(M.MAVLink_param_set_message(1, 1, b"AHRS_PRIMARY", 3.0, M.MAV_PARAM_TYPE_REAL32)))
+    link.sent.clear()
+    step()
+    # the answer carries the primary in force (0, dcm), not the 3 asked for; nothing is queued
+    assert _param_values(gcs, link.sent) == [("AHRS_PRIMARY", 0.0)]
+    assert bridge.face.params["AHRS_PRIMARY"] == 0 and bridge.pending == [] and node.primary == "dcm"
+    # a running one is taken, from the next frame
+    link.inbox.append(gcs.msg(M.MAVLink_param_set_message(1, 1, b"AHRS_PRIMARY", 1.0, M.MAV_PARAM_TYPE_REAL32)))
+    link.sent.clear()
+    step()
+    assert _param_values(gcs, link.sent) == [("AHRS_PRIMARY", 1.0)]
+    step()
+    assert node.primary == "madgwick" and bridge.applied == 1 and bridge.refused == 0
+
+
+def test_a_change_the_core_had_to_undo_is_announced(monkeypatch):
+    core, node, bridge, link, step = _flying(attitude=("dcm", "madgwick"))
+    gcs = Gcs()
+    # a check that lets through what the core then cannot apply (the path a future parameter
+    # without a check of its own would take)
+    monkeypatch.setattr(GcsBridge, "_acceptable", staticmethod(lambda node, name, value: True))
+    link.inbox.append(gcs.msg(M.MAVLink_param_set_message(1, 1, b"AHRS_PRIMARY", 3.0, M.MAV_PARAM_TYPE_REAL32)))
+    link.sent.clear()
+    step()  # the face accepts and echoes 3; the core refuses it at the next frame's start
+    assert _param_values(gcs, link.sent) == [("AHRS_PRIMARY", 3.0)]
+    link.sent.clear()
+    step()
+    assert bridge.refused == 1 and node.primary == "dcm" and bridge.face.params["AHRS_PRIMARY"] == 0
+    # the undo goes out on the link: the ground station's last word is the value in force
+    assert _param_values(gcs, link.sent)[0] == ("AHRS_PRIMARY", 0.0)
+
+
+def test_zero_compass_offsets_go_out_as_plus_zero():
+    core, node, bridge, link, step = _flying()
+    for axis in "XYZ":
+        v = bridge.face.params[f"COMPASS_OFS_{axis}"]
+        assert v == 0.0 and math.copysign(1.0, v) == 1.0
