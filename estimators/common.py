@@ -613,6 +613,8 @@ class StreamingAttitudeFilter:
         self._t = 0.0  # s of samples since the filter was made
         self._t_aligned = 0.0  # s, the (last) alignment
         self._t_field = math.inf  # s, the last field sample used (inf: none yet, never stale)
+        self._t_mag_seen = -math.inf  # s, the last magnetometer sample received (used or refused)
+        self._stale_refused = False  # the heading went stale while the gate refused arriving samples
         if q0 is not None:
             q = np.asarray(q0, dtype=float)
             if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) == 0.0:
@@ -692,9 +694,25 @@ class StreamingAttitudeFilter:
             # no field sample used for MAG_STALE_S (a compass that dropped out, or one the gate
             # refuses): the heading is the gyro's again, and treated as unknown
             self._heading_known = False
+            self._stale_refused = self._t_mag_seen > self._t_field
             c["heading_stale"] += 1
+        if m is not None:
+            self._t_mag_seen = t
         gated = False
-        if not (self._aligned and self._heading_known):
+        if self._aligned and not self._heading_known and self._stale_refused and m is not None:
+            # stale because the gate refused a disturbed field (a magnet near the sensor), not
+            # because the compass went away: the first sample the gate passes again is the
+            # compass's word, but no better than any other (BROAD's attached-magnet trial: the
+            # turn onto it put Madgwick's heading 46 deg off). It corrects at the filter's own
+            # gain, as before the outage; no turn
+            gated = True
+            if self._mag_accept(m, mn):
+                self._heading_known = True
+                self._stale_refused = False
+            else:
+                c["mag_rejected"] += 1
+                m = None
+        elif not (self._aligned and self._heading_known):
             if m is not None and self._aligned and t - self._t_aligned > ALIGN_MAG_WAIT_S:
                 # a field sample long after the start (a compass that came up late, or came
                 # back): turn the heading onto it and keep the tilt the filter has flown, and its

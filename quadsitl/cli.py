@@ -53,6 +53,35 @@ SEED = click.IntRange(0, 2**63 - 1)
 """A random seed: the range the scenario files accept."""
 
 
+def jsonable(x):
+    """``x`` with every non-finite float as None and numpy scalars and arrays as Python values:
+    what every ``--json`` prints, so that strict JSON readers (a browser's JSON.parse, jq,
+    Python's with ``parse_constant``) read it. A NaN figure means "not measured"."""
+    import math
+
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {k: jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (float, np.floating)):
+        f = float(x)
+        return f if math.isfinite(f) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def json_text(obj, **kw) -> str:
+    """``json.dumps`` of :func:`jsonable` ``(obj)``, refusing anything that is not strict JSON."""
+    return json.dumps(jsonable(obj), allow_nan=False, **kw)
+
+
 def check_output_file(path: str | None, option: str, prog: str) -> None:
     """Exit 2 with one line when ``path`` cannot be written (its folder missing, not a folder, or
     not writable; the path a folder): checked before any work, so none is lost to it."""
@@ -68,6 +97,19 @@ def check_output_file(path: str | None, option: str, prog: str) -> None:
         why = f"not a directory: {os.path.dirname(path)}"
     elif not os.access(folder, os.W_OK):
         why = f"cannot write in {os.path.dirname(path) or '.'}"
+    else:
+        # the folder says yes; the file system may still say no (/proc, a read-only mount, an
+        # existing file without write permission): ask it, leaving no file behind
+        existed = os.path.exists(path)
+        try:
+            with open(path, "ab"):
+                pass
+        except OSError as exc:
+            why = exc.strerror or str(exc)
+        else:
+            if not existed:
+                with contextlib.suppress(OSError):
+                    os.remove(path)
     if why is not None:
         click.echo(f"quadsitl {prog}: {option} {path}: {why}", err=True)
         sys.exit(2)
@@ -172,7 +214,9 @@ def main():
 )
 @click.option("--speed", type=Speed(), default="max", show_default=True,
               help="'max' = as fast as lock-step allows; a number paces simulated time to the wall clock (1 = real time).")
-@click.option("--no-lockstep", is_flag=True, help="Free-run: send frames without waiting for answers.")
+@click.option("--no-lockstep", is_flag=True,
+              help="Free-run: send frames without waiting for answers (with --speed max, faster than an "
+                   "estimator can take them: pace it with --speed 1).")
 @click.option("--wait", "wait_s", type=Finite(min=0.0, min_open=True), default=10.0, show_default=True,
               help="Give up (exit 1) when no answer arrives for this long, in wall-clock seconds (> 0).")
 @click.option("--resend", "resend_s", type=Finite(min=0.01), default=0.25, show_default=True,
@@ -208,6 +252,11 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
     ctx = click.get_current_context()
     if not nmea_spec and ctx.get_parameter_source("baud") == click.core.ParameterSource.COMMANDLINE:
         click.echo("quadsitl sim: ignored: --baud (it is the rate of --nmea, not given)", err=True)
+    if no_lockstep and speed is None and estimator != "none":
+        # measured: an estimator on loopback took 2520 of 5000 frames sent this way
+        click.echo("quadsitl sim: note: --no-lockstep at --speed max sends the frames as fast as the physics runs; "
+                   "an estimator on the link drops what it cannot take (about half on a 2-core machine) and "
+                   "nothing here waits to count it; --speed 1 paces it to real time", err=True)
     if control_source is None:
         control_source = sc.control_source if estimator != "none" and not no_lockstep else "truth"
     link = None
@@ -275,7 +324,7 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
         "interrupted": interrupted,
     }
     if as_json:
-        click.echo(json.dumps(summary))
+        click.echo(json_text(summary))
     else:
         if not quiet:
             click.echo("", err=True)

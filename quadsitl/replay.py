@@ -22,7 +22,7 @@ from protocol.logsource import log_declination
 from quadsitl.ulog import open_recording
 from quadsitl.estimation import ATTITUDE_FILTERS, POSITION_FILTERS, PRIMARY_COMPONENT, THESIS_EPOCH
 from quadsitl.estimation import CoreConfig, EstimatorCore, _yaw_rotate
-from quadsitl.frames import quat_conj, quat_from_euler, quat_mul, quat_to_euler, wrap_pi
+from quadsitl.frames import geodetic_to_ned, ned_to_geodetic, quat_conj, quat_from_euler, quat_mul, quat_to_euler, wrap_pi
 
 AXES = ("roll", "pitch", "yaw")
 NED_AXES = ("north", "east", "down")
@@ -116,6 +116,7 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
     true_e = np.full((n, 3), np.nan)
     t_rel = np.zeros(n)
     pos_err = np.full((n, 3), np.nan)
+    scored = np.zeros(n, dtype=bool)
     t0 = rec.frames[0].imu.t_s if n else 0.0
     answered = differing = 0
     per_key: dict = {}
@@ -131,7 +132,15 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
             if fr.imu.t_s - t0 >= skip_s and (until_s is None or fr.imu.t_s - t0 <= until_s):
                 for name in names:
                     att_err[name][i] = wrap_pi(est_e[name][i] - true_e[i])
-                pos_err[i] = out.p_n - fr.truth.p_n
+                scored[i] = True
+                origin = core.position.origin
+                if origin is not None:
+                    # the estimate's local frame starts at its first GPS fix, the truth's at the
+                    # simulator's origin: compare where each says the vehicle is (as fly does,
+                    # from GLOBAL_POSITION_INT), the error in NED metres at the true position
+                    lat, lon, alt = ned_to_geodetic(out.p_n, (origin.lat_deg, origin.lon_deg, origin.alt_m))
+                    tr = fr.truth
+                    pos_err[i] = geodetic_to_ned(float(lat), float(lon), float(alt), (tr.lat_deg, tr.lon_deg, tr.alt_m))
         if rec.answers:
             exp = _answer_expectations(config, out)
             frame_differs = False
@@ -160,7 +169,13 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
     notes = []
     if unknown:
         notes.append(f"recorded answers with no counterpart in this configuration: {', '.join(unknown)}")
-    compared = int(np.sum(np.isfinite(pos_err[:, 0]))) if n else 0
+    if differing:
+        notes.append(
+            f"{differing} of {answered} answered frames differ from the live answers: the tlog does not record "
+            "the live estimator's options; replay with the ones it ran with (--attitude, --position, --tuning, "
+            "--params, --gps-accel, --gyro-cal, --compass-offsets, --gps-delay, --declination); a flight on "
+            "--gps nmea took its fixes from the serial line, which the tlog does not hold")
+    compared = int(np.sum(scored)) if n else 0
     if n and not compared:
         span = float(t_rel[-1])
         notes.append(f"nothing scored: the recording spans {span:.1f} s" + (
@@ -178,7 +193,7 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
         filter_counters={k: dict(f.counters) for k, f in core.filters.items()}, notes=notes,
         series={"t_s": t_rel, "reference_deg": np.degrees(true_e),
                 "estimate_deg": {name: np.degrees(v) for name, v in est_e.items()},
-                "scored": np.isfinite(pos_err[:, 0])},
+                "scored": scored},
     )
 
 
@@ -455,6 +470,19 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
     )
 
 
+class NothingToScore(ValueError):
+    """The scoring window (``skip_s`` to ``until_s``) lies beyond the recording: refused before
+    the filters run, with the recording's span in the message."""
+
+
+def _check_window(span_s: float, skip_s: float, until_s: float | None, default_skip: bool) -> None:
+    if span_s <= skip_s:
+        how = (f"the default --skip {skip_s:g} s for real logs (their first seconds are the vehicle at rest "
+               "and the autopilot's own start)" if default_skip else f"--skip {skip_s:g} s")
+        raise NothingToScore(f"nothing to score: the recording spans {span_s:.1f} s of IMU samples, all of it "
+                             f"inside {how}; give --skip below {span_s:.1f}")
+
+
 def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = None, fmt: str = "auto",
            igrf_from_log: bool = True, progress=None, until_s: float | None = None,
            autopilot_dcm: bool = True) -> ReplayResult:
@@ -469,7 +497,14 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
     cfg = core_config if core_config is not None else CoreConfig()
     rec = open_recording(path, fmt)
     if isinstance(rec, HilRecording):
-        return replay_hil(rec, cfg, 0.0 if skip_s is None else float(skip_s), progress, until_s)
+        skip = 0.0 if skip_s is None else float(skip_s)
+        if rec.frames:
+            _check_window(rec.frames[-1].imu.t_s - rec.frames[0].imu.t_s, skip, until_s, False)
+        return replay_hil(rec, cfg, skip, progress, until_s)
+    imu_t = [e.t_s for e in rec.of_kind("imu")]
+    if imu_t:
+        _check_window(imu_t[-1] - imu_t[0], DEFAULT_SKIP_REAL_S if skip_s is None else float(skip_s), until_s,
+                      skip_s is None)
     if igrf_from_log and rec.utc_date is not None and cfg.igrf_date == THESIS_EPOCH:
         cfg = dataclasses.replace(cfg, igrf_date=rec.utc_date)
     # automatic declination: until a 3D fix (or without one) the autopilot's own setting, not

@@ -55,6 +55,18 @@ def test_a_tlog_that_cannot_be_written_is_refused_first(tmp_path, args):
     (tmp_path / "afile").write_text("")
     r = _run([*args, "--tlog", str(tmp_path / "afile" / "x.tlog")])
     assert r.exit_code == 2 and "not a directory" in r.output, r.output
+    # a folder the permission bits allow but the file system refuses (/proc takes no new file):
+    # one line, not the traceback of the open() after the checks
+    r = _run([*args, "--tlog", "/proc/quadsitl-test.tlog"])
+    assert r.exit_code == 2 and "--tlog /proc/quadsitl-test.tlog" in r.output and "Traceback" not in r.output, r.output
+    # an existing writable file is accepted and left as it was; a new one is not left behind
+    keep = tmp_path / "keep.tlog"
+    keep.write_bytes(b"x")
+    from quadsitl.cli import check_output_file
+
+    check_output_file(str(keep), "--tlog", "test")
+    check_output_file(str(tmp_path / "new.tlog"), "--tlog", "test")
+    assert keep.read_bytes() == b"x" and not (tmp_path / "new.tlog").exists()
 
 
 def test_other_output_paths_are_checked_before_the_work(tmp_path):
@@ -98,14 +110,14 @@ def test_replay_window_and_values(own_tlog, tmp_path):
                      ("--mag-noise", "50")):
         r = _run(["replay", str(own_tlog), opt, val])
         assert r.exit_code == 2 and opt in r.output, (opt, val, r.output)
-    # our own tlogs honour --until, and a window past the end says nothing was scored
+    # our own tlogs honour --until, and a window past the end is refused before the filters run
     full = json.loads(_run(["replay", str(own_tlog), "--json", "--quiet", "--declination", "2.5"]).output)
     cut = json.loads(_run(["replay", str(own_tlog), "--json", "--quiet", "--declination", "2.5", "--until",
                            "1.5"]).output)
     assert 0 < cut["compared_samples"] < full["compared_samples"] and cut["until_s"] == 1.5
-    empty = json.loads(_run(["replay", str(own_tlog), "--json", "--quiet", "--declination", "2.5", "--skip",
-                             "10"]).output)
-    assert empty["compared_samples"] == 0 and any("nothing scored" in n for n in empty["notes"])
+    r = _run(["replay", str(own_tlog), "--json", "--quiet", "--declination", "2.5", "--skip", "10"])
+    assert r.exit_code == 2 and "nothing to score" in r.output and "--skip 10 s" in r.output, r.output
+    assert r.output.count("\n") == 1 and "{" not in r.output  # one line, no JSON of NaN
     (tmp_path / "afile").write_text("")
     r = _run(["replay", str(own_tlog), "--out", str(tmp_path / "afile" / "figs")])
     assert r.exit_code == 2 and "--out" in r.output, r.output

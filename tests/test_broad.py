@@ -268,12 +268,31 @@ def test_tune_broad_writes_a_file_that_broad_reproduces(tmp_path):
 
 
 def test_json_output_writes_an_unscored_trials_nan_as_null():
-    from quadsitl.commands.broad import _nan_to_none
+    from quadsitl.cli import json_text
 
     doc = {"mean": {"dcm": _m(1.0, 0.5, 0.5)}, "trials": {"B": {"dcm": _m(math.nan, math.nan, math.nan)}},
-           "unscored_trials": ["B"], "x": [math.inf, 2.0]}
-    text = json.dumps(_nan_to_none(doc), allow_nan=False)  # raises on any NaN left
+           "unscored_trials": ["B"], "x": [math.inf, 2.0], "np": [np.float32(np.nan), np.arange(2), np.bool_(True)]}
+    text = json_text(doc)  # json.dumps(allow_nan=False) inside: raises on any NaN left
     back = json.loads(text)
     assert back["trials"]["B"]["dcm"] == {"total_rmse_deg": None, "heading_rmse_deg": None,
                                           "inclination_rmse_deg": None}
     assert back["mean"]["dcm"] == _m(1.0, 0.5, 0.5) and back["x"] == [None, 2.0]
+    assert back["np"] == [None, [0, 1], True]
+
+
+MAGNET_TRIAL = "34_disturbed_attached_magnet_3cm"
+
+
+@pytest.mark.skipif(not (DATA / f"{MAGNET_TRIAL}.mat").is_file(),
+                    reason=f"BROAD trial {MAGNET_TRIAL}.mat absent from {DATA} (see ../shared/data/ORIGINS.md)")
+def test_a_magnet_on_the_sensor_does_not_snap_madgwick_s_heading():
+    """Trial 34: a magnet fixed 3 cm from the sensor. Our disturbance gate refuses the field for
+    more than MAG_STALE_S at a time; session 8's staleness rule then turned the heading onto the
+    first sample the gate passed again, itself still disturbed: Madgwick's total RMSE went from
+    3.57 to 46.6 deg and its 12-trial mean from 5.32 to 9.16, above BROAD's published Madgwick
+    (5.68 on those trials), so the issue's BROAD target was silently missed (found by a review,
+    bisected). A field the gate refused is the compass's own word again at the filter's gain.
+    Bound: BROAD's own published Madgwick (one parameter set, 'tagp') on this trial."""
+    published = _read_published("madgwick")["trials"][MAGNET_TRIAL]["tagp_parameters"]["total_rmse_deg"]
+    r = broad.evaluate_trial(DATA / f"{MAGNET_TRIAL}.mat", filters=("madgwick",))
+    assert r["rmse"]["madgwick"]["total_rmse_deg"] < published

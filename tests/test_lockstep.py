@@ -272,12 +272,19 @@ def test_replay_of_a_live_flight_gives_the_same_estimates_bit_for_bit(tmp_path):
     import json
 
     tlog = tmp_path / "live.tlog"
-    subprocess.run([sys.executable, "-m", "quadsitl.cli", "fly", "--scenario", "hover", "--duration", "6",
-                    "--quiet", "--tlog", str(tlog)], check=True, capture_output=True, timeout=300, cwd=tmp_path)
-    res = subprocess.run([sys.executable, "-m", "quadsitl.cli", "replay", str(tlog), "--json", "--quiet"],
-                         capture_output=True, text=True, timeout=300)
+    live = subprocess.run([sys.executable, "-m", "quadsitl.cli", "fly", "--scenario", "hover", "--duration", "6",
+                           "--json", "--tlog", str(tlog)], check=True, capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path)
+    flown = json.loads(live.stdout)
+    res = subprocess.run([sys.executable, "-m", "quadsitl.cli", "replay", str(tlog), "--json", "--quiet",
+                          "--skip", repr(flown["scored_from_s"])], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     d = json.loads(res.stdout)
+    # the position scored as fly scores it: where the estimate says the vehicle is against where
+    # it is (replay compared the estimator's local frame, whose origin is its first fix, with
+    # the simulator's: metres off); equal to the wire's degE7 quantisation, 1.1 cm a step
+    for ax in ("north", "east", "down"):
+        assert d["position_rmse_m"][ax] == pytest.approx(flown["position_rmse_m"][ax], abs=0.01), ax
     assert d["frames"] == 1500 and d["answers"]["frames_answered"] == 1500
     assert d["answers"]["frames_differing"] == 0, d["answers"]
     assert {"1:ATTITUDE_QUATERNION", "201:ATTITUDE_QUATERNION", "204:ATTITUDE_QUATERNION"} <= set(

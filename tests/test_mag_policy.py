@@ -136,3 +136,37 @@ def test_a_garbage_first_reading_does_not_switch_the_compass_off(name):
     est_absent, none = fly(absent)
     assert none == [] and np.array_equal(est, est_absent)
     assert np.degrees(np.abs(heading_error(est[-1:], q[-1:])))[0] < 15.0
+
+
+@pytest.mark.parametrize("name", ["dcm", "madgwick"])
+def test_a_field_the_gate_refused_is_not_snapped_onto_when_it_passes_again(name):
+    """DCM and Madgwick gate the field (norm and dip). Refused for longer than MAG_STALE_S (a
+    magnet near the sensor: 0.6 x the field added along body x for 8 s here), the heading counts
+    as unknown (no GPS
+    acceleration through it); the first sample the gate passes again may still be disturbed:
+    here it is the field turned 30 deg in heading (same norm, same dip: nothing can refuse it),
+    then the true field again. Session 8's rule turned the heading onto that sample (30 deg at
+    once, and back at the filter's gain); now a refused field is the compass's word again at
+    the filter's own gain: one sample moves the heading by at most a compass step (a few
+    hundredths of a degree at these gains), so it stays within 1 deg of the truth throughout."""
+    n = 4000
+    t = np.arange(n) * DT
+    q = np.tile(F.quat_from_euler(0.0, 0.0, 1.0), (n, 1))
+    imu = synth_imu(t, q)
+    mag = imu.mag_b.copy()
+    bad = slice(500, 2500)  # 8 s
+    mag[bad] += 0.6 * np.linalg.norm(mag[0]) * np.array([1.0, 0.0, 0.0])  # norm and dip both off
+    mag[2500] = F.quat_to_dcm(F.quat_from_euler(0.0, 0.0, np.radians(30.0))).T @ imu.mag_b[2500]
+    keep = np.zeros(n, bool)
+    keep[::4] = True
+    mag[~keep] = np.nan
+    cls, params = FILTERS[name]
+    # DCM gates nothing by default (ArduPilot); Madgwick's default gate: 20 % of norm, 10 deg of dip
+    f = cls(params(mag_norm_tol=0.2, mag_dip_tol_rad=np.radians(10.0)), q0=imu.q_nb[0])
+    err = np.empty(n)
+    for k in range(n):
+        f.update(imu.gyro_b[k], imu.accel_b[k], None if np.isnan(mag[k, 0]) else mag[k], imu.dt[k])
+        err[k] = abs(float(heading_error(f.q_nb[None, :], q[k:k + 1])[0]))
+    assert f.counters["mag_rejected"] == 500 and f.counters["heading_stale"] == 1
+    assert f.counters["heading_late"] == 0
+    assert np.degrees(err).max() < 1.0

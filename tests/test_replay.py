@@ -220,13 +220,13 @@ def test_ardupilot_board_trim_is_applied_with_its_sign():
         assert with_trim.attitude_rmse_deg[name]["roll"] < without.attitude_rmse_deg[name]["roll"]
 
 
-def test_a_log_shorter_than_the_skip_says_so():
-    # 21 s of telemetry-rate IMU against the default 30 s skip: nothing to score, and the note
-    # says why and what to do, instead of a table of NaN alone
-    res = replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)))
-    assert res.compared_samples == 0 and math.isnan(res.attitude_rmse_deg["dcm"]["roll"])
-    note = next(n for n in res.notes if n.startswith("nothing scored"))
-    assert "inside --skip 30 s" in note and "smaller --skip" in note
+def test_a_log_shorter_than_the_skip_is_refused_and_says_so():
+    # 21 s of telemetry-rate IMU against the default 30 s skip: nothing to score; refused before
+    # the filters run (a table of NaN, exit 0, was what a user got), saying why and what to do
+    from quadsitl.replay import NothingToScore
+
+    with pytest.raises(NothingToScore, match=r"spans 2\d\.\d s .*default --skip 30 s.*give --skip below"):
+        replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)))
     assert replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)), skip_s=5.0).compared_samples > 0
 
 

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import click
+
+from quadsitl.cli import json_text
 
 
 @click.command("bench")
@@ -43,6 +44,6 @@ def command(repeats, samples, runs, scenario_name, as_json, quiet):
         with progress(total, "measuring") as bar:
             result = bench.run_bench(data, repeats=repeats, runs=runs, scenario=scenario_name, progress=bar.update)
     if as_json:
-        click.echo(json.dumps(result, indent=2))
+        click.echo(json_text(result, indent=2))
     else:
         click.echo(bench.table(result))

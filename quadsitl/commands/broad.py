@@ -3,11 +3,12 @@ beside BROAD's published Madgwick and Mahony results (docs/report.md)."""
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import click
+
+from quadsitl.cli import json_text
 
 
 @click.command("broad")
@@ -87,7 +88,7 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
         except ImportError:
             click.echo("quadsitl broad: matplotlib is missing, no figure (pip install 'quadsitl[plot]')", err=True)
     if as_json:  # NaN (an unscored trial's figures) as null: strict JSON
-        click.echo(json.dumps(_nan_to_none(s), indent=2, sort_keys=True, allow_nan=False))
+        click.echo(json_text(s, indent=2, sort_keys=True))
         return
     cols = list(broad.FILTERS) + [f"broad_{a}" for a in ("madgwick", "mahony")]
     click.echo("BROAD total RMSE, deg (heading / inclination below)" + (f", first {samples} samples" if samples else ""))
@@ -118,18 +119,6 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
         click.echo(f"Target (best filter beats BROAD's Madgwick mean total on these {s['n_trials']} trials): "
                    + ("MET" if t["met"] else "MISSED")
                    + f" - {t['best_filter']} {t['ours_total_deg']:.3f} deg vs Madgwick {t['broad_madgwick_total_deg']:.3f} deg")
-
-
-def _nan_to_none(x):
-    import math
-
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _nan_to_none(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_nan_to_none(v) for v in x]
-    return x
 
 
 def plot_rmse(s: dict, out_dir) -> str:

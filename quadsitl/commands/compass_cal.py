@@ -3,12 +3,11 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import click
 
-from quadsitl.cli import SEED, Finite, _load_scenario, check_output_file
+from quadsitl.cli import SEED, Finite, _load_scenario, check_output_file, json_text
 
 HELP = """Calibrate the scenario's compass on the ground before flight, as ArduPilot's onboard
 calibration ("compass dance") does: the vehicle is turned kinematically at the take-off point,
@@ -62,7 +61,7 @@ def command(scenario_name, seed, duration, refine, soft_iron, out_path, as_json)
                "residual_t": cal.residual_t, "field_norm_t": cal.field_norm_t, "n_readings": cal.n_readings,
                "ardupilot": cal.ardupilot_params(),
                "soft_iron_m": None if cal.soft_iron_m is None else [list(r) for r in cal.soft_iron_m]}
-        click.echo(json.dumps(doc, indent=2, sort_keys=True))
+        click.echo(json_text(doc, indent=2, sort_keys=True))
     else:
         ut = 1e6
         click.echo(f"compass calibration of {sc.name} (seed {sc.seed}): {cal.n_readings} readings over "

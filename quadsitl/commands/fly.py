@@ -3,7 +3,6 @@ the scenario in lock-step against it, and scores every filter against the truth.
 
 from __future__ import annotations
 
-import json
 import os
 import socket
 import subprocess
@@ -15,7 +14,7 @@ import numpy as np
 
 from quadsitl.commands.estimate import build_core_config, core_options
 from quadsitl.cli import (DURATION, SCENARIO_HELP, SEED, Speed, _load_scenario, _progress_printer, check_output_file,
-                          stop_on_sigint)
+                          json_text, stop_on_sigint)
 
 
 def free_udp_port() -> int:
@@ -258,7 +257,7 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
     if each_primary:
         main["tracking_rmse_m_by_primary"] = {r["primary"]: r["tracking_rmse_m"] for r in results}
     if as_json:
-        click.echo(json.dumps(main, indent=2))
+        click.echo(json_text(main, indent=2))
         if any(r.get("interrupted") for r in results):
             sys.exit(130)
         return

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -10,7 +9,7 @@ import time
 
 import click
 
-from quadsitl.cli import Finite
+from quadsitl.cli import Finite, json_text
 
 
 def _names(value: str) -> tuple:
@@ -80,7 +79,7 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
     """
     from protocol.logsource import LogFormatError
     from quadsitl.estimation import CoreConfig
-    from quadsitl.replay import replay
+    from quadsitl.replay import NothingToScore, replay
 
     if skip_s is not None and until_s is not None and until_s <= skip_s:
         click.echo(f"quadsitl replay: --until {until_s:g} must be greater than --skip {skip_s:g}: nothing would be "
@@ -128,7 +127,7 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
     try:
         res = replay(file, cfg, skip_s=skip_s, fmt=fmt, progress=progress, until_s=until_s,
                      autopilot_dcm=autopilot_dcm)
-    except LogFormatError as exc:
+    except (LogFormatError, NothingToScore) as exc:
         click.echo(f"quadsitl replay: {exc}", err=True)
         sys.exit(2)
     except OSError as exc:
@@ -152,7 +151,7 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
         d = res.as_dict()
         d["wall_time_s"] = round(wall, 3)
         d["figures"] = figures
-        click.echo(json.dumps(d, default=float, allow_nan=True))
+        click.echo(json_text(d))
         return
     st = res.stats
     click.echo(f"{res.path}: {res.kind}{' (' + res.vehicle + ')' if res.vehicle else ''}")

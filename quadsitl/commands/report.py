@@ -3,13 +3,12 @@ targets met/missed and the figures 3.8-3.15 / 3.19-3.22 as PNGs (docs/report.md)
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 
 import click
 
-from quadsitl.cli import Finite
+from quadsitl.cli import Finite, json_text
 
 from quadsitl.thesis_tables import THESIS_ATTITUDE_RMSE_DEG as THESIS_ATT  # tables 3.2 / 3.3
 
@@ -523,7 +522,7 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
             doc["interrupted"] = summary["interrupted"]
         doc["thesis"] = {"attitude_rmse_deg": THESIS_ATT, "suh_table_3_1": THESIS_SUH,
                          "position_rmse_m": {"thesis": THESIS_POS}, "kalman_vs_gps_target": KALMAN_VS_GPS}
-        click.echo(json.dumps(doc, indent=2, sort_keys=True))
+        click.echo(json_text(doc, indent=2, sort_keys=True))
     else:
         click.echo(render_text(summary))
         for p in written:

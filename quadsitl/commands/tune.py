@@ -3,12 +3,11 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import click
 
-from quadsitl.cli import SEED, Finite
+from quadsitl.cli import SEED, Finite, json_text
 
 COSTS_HELP = (
     "Costs (mean over the flights; |.| = norm over the 3 axes of the per-axis RMSE from the end of "
@@ -120,7 +119,7 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
     if as_json:
         if no_gain:
             click.echo(f"quadsitl tune: {no_gain}", err=True)
-        click.echo(json.dumps(summary, indent=1, sort_keys=True))
+        click.echo(json_text(summary, indent=1, sort_keys=True))
         return
     click.echo(f"{filter_name}: cost {summary['cost_function']} over {summary['n_flights']} flight(s)")
     click.echo(f"  before (defaults): {before:.5g}")
