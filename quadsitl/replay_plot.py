@@ -25,11 +25,24 @@ def _decimate(n: int) -> np.ndarray:
 
 
 def _broken(t: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """``y`` (float, rows = samples) with the first sample after each gap longer than GAP_S set
-    to NaN, so that matplotlib does not join the two sides."""
-    out = np.array(y, dtype=float, copy=True)
+    """``y`` (float, rows = samples; angles in degrees, wrapped to +-180) with the first sample
+    after each gap longer than GAP_S, and after each wrap (a step of more than 180 deg: the
+    angle crossed +-180), set to NaN, so that matplotlib does not join the two sides with a
+    vertical line across the plot."""
+    out = wrap_breaks(y)
     if t.size > 1:
         out[1:][np.diff(t) > GAP_S] = np.nan
+    return out
+
+
+def wrap_breaks(y_deg) -> np.ndarray:
+    """A copy of ``y_deg`` (angles in degrees wrapped to +-180; rows = samples) with NaN on the
+    sample after each step of more than 180 deg (the angle crossed +-180), so that a plotted
+    line breaks there instead of crossing the whole axis."""
+    out = np.array(y_deg, dtype=float, copy=True)
+    if out.shape[0] > 1:
+        with np.errstate(invalid="ignore"):
+            out[1:][np.abs(np.diff(np.asarray(y_deg, dtype=float), axis=0)) > 180.0] = np.nan
     return out
 
 

@@ -846,15 +846,22 @@ def de_search(run: Runner) -> dict:
     return {"best_params": best["params"], "best_cost": best["cost"], "evaluations": counter[0]}
 
 
-def run_tune(cfg: TuneConfig, executor, resume: bool = False, stop_after=None, progress=None) -> dict:
+def run_tune(cfg: TuneConfig, executor, resume: bool = False, stop_after=None, progress=None,
+             flights_progress=None) -> dict:
     """The whole tuning: flights, reference costs (defaults, and the thesis's values where it
     gives them), the chosen searches; writes ``tune_<filter>.json`` after every batch and
-    ``best_<filter>.json``; returns the summary (no wall-clock values)."""
+    ``best_<filter>.json``; returns the summary (no wall-clock values). ``flights_progress(done,
+    total)`` is called as the flights not yet in the cache are simulated (before any trial)."""
     out = Path(cfg.out_dir)
     flights = flight_specs(cfg.seed, cfg.flights, cfg.duration_s, cfg.cache_dir or (out / "cache"))
     # simulate each flight once, in parallel, before any trial
-    for f in [executor.submit(prepare_flight, fl) for fl in flights]:
+    missing = sum(1 for fl in flights if not cache_path(fl).exists())
+    if flights_progress is not None and missing:
+        flights_progress(0, missing)
+    for i, f in enumerate([executor.submit(prepare_flight, fl) for fl in flights]):
         f.result()
+        if flights_progress is not None and missing:
+            flights_progress(min(i + 1, missing), missing)
     run = Runner(cfg, executor, flights, resume, stop_after, progress)
     name = cfg.filter
     refs = {"default": default_values(name, cfg.cost)}

@@ -218,3 +218,14 @@ def test_options_that_cannot_take_effect_are_said_to_be_ignored():
     assert "ignored: --signing-key" in r.output and "ignored: --baud" in r.output, r.output
     r = _run(["sim", "--estimator", "none", "--duration", "0.1", "--baud", "9600"])
     assert r.exit_code == 0 and "ignored: --baud" in r.output, r.output
+
+
+def test_every_message_names_the_option_it_is_about():
+    # session 11 review: these said gps_delay_s / control_source / baud, not the option a user typed
+    # (and click's FloatRange let NaN through --gps-delay)
+    for args, opt in ((["fly", "--gps-delay", "nan"], "--gps-delay"), (["estimate", "--gps-delay", "nan"], "--gps-delay"),
+                      (["sim", "--estimator", "none", "--control-source", "estimate", "--duration", "1"],
+                       "--control-source estimate"),
+                      (["nmea", "--port", "pty", "--baud", "600"], "--baud 600")):
+        r = _run(args)
+        assert r.exit_code == 2 and opt in r.output and "Traceback" not in r.output, (args, r.output)

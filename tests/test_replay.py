@@ -248,3 +248,13 @@ def test_board_trim_on_both_axes_ardusub():
         for ax, trim in (("roll", res.board_trim_deg[0]), ("pitch", res.board_trim_deg[1])):
             assert abs(res.attitude_mean_deg[name][ax]) < 0.3, (name, ax, res.attitude_mean_deg[name])
             assert raw.attitude_mean_deg[name][ax] == pytest.approx(trim, abs=0.3), (name, ax)
+
+
+def test_plotted_angles_break_where_they_wrap():
+    # a yaw going through 180 deg used to be drawn as a vertical line across the whole panel
+    from quadsitl.replay_plot import wrap_breaks
+
+    y = np.array([[170.0, 1.0], [179.0, 2.0], [-179.0, 3.0], [-170.0, 4.0]])
+    out = wrap_breaks(y)
+    assert np.isnan(out[2, 0]) and np.isfinite(out[[0, 1, 3], 0]).all() and np.isfinite(out[:, 1]).all()
+    assert np.array_equal(wrap_breaks(np.array([1.0, 2.0])), [1.0, 2.0])  # one axis, nothing to break

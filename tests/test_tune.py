@@ -173,7 +173,9 @@ def test_resume_refuses_another_configuration(tmp_path, cache_dir, flights):
     args = _args(tmp_path / "a", cache_dir, "--resume")
     args[args.index("--trials") + 1] = "7"
     res = CliRunner().invoke(tune_command, args)
-    assert res.exit_code != 0 and "written for" in res.output
+    # one line naming what differs, exit 2, before any flight or trial (no progress printed)
+    assert res.exit_code == 2 and "was written with trials 6 (now 7)" in res.output, res.output
+    assert "trials so far" not in res.output and "tune dcm" not in res.output
 
 
 def test_json_shape_and_files(tmp_path, cache_dir, flights):
@@ -233,3 +235,20 @@ def test_thesis_cost_run_searches_the_measurement_noise(tmp_path, cache_dir, fli
         assert t["flight_costs"] == pytest.approx(want, rel=1e-12)
     other = _cli([a for a in args if a not in ("--cost", "thesis")] + ["--resume"])
     assert other.exit_code != 0
+
+
+def test_ctrl_c_before_the_first_trial_does_not_claim_kept_trials(tmp_path, monkeypatch):
+    # interrupted while the flights are simulated: there is no results file yet, and the message
+    # used to say "trials so far kept in OUT/tune_dcm.json" all the same
+    seen = []
+
+    def interrupted(cfg, ex, **kw):
+        kw["flights_progress"](0, 2)
+        seen.append(cfg.results_path)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tune, "run_tune", interrupted)
+    res = CliRunner().invoke(tune_command, ["--filter", "dcm", "--trials", "6", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 130 and seen and not seen[0].exists()
+    assert "before the first trial" in res.output and "trials so far kept" not in res.output
+    assert "simulating the flights for the cache: 0/2" in res.output

@@ -73,7 +73,7 @@ def core_options(f):
     f = click.option("--declination", default="auto", show_default=True,
                      help="Magnetic declination, degrees east of true north, or 'auto' = IGRF at the first "
                           "GPS fix (2.5 deg until then).")(f)
-    f = click.option("--gps-delay", "gps_delay_s", type=click.FloatRange(0.0, 2.0), default=0.0, show_default=True,
+    f = click.option("--gps-delay", "gps_delay_s", type=Finite(min=0.0, max=2.0), default=0.0, show_default=True,
                      help="Age of each GPS fix when it arrives, s (ArduPilot's GPS_DELAY_MS): the position "
                           "filter fuses it against its state of that long ago (the Kalman filter replays "
                           "the steps since), and with --gps-accel each attitude filter compares the GPS "
@@ -280,7 +280,10 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
         link.close()
         for g in gcs_links:
             g.close()
-    msg = f"quadsitl estimate: {stats.frames} frames, {stats.duplicates} repeated, {stats.resets} resets"
+    # a flight's first frame carries the reset bit, and the simulator asks for its last frame
+    # again to collect the other filters' estimates: one of each is a clean run
+    msg = (f"quadsitl estimate: {stats.frames} frames, {stats.resets} flight start(s) (reset bit), "
+           f"{stats.duplicates} frame(s) sent again and answered from the cache")
     if gps_in is not None:
         msg += f", {gps_in.fixes} NMEA fixes, NMEA errors {dict(gps_in.errors) or 'none'}"
     if face is not None:

@@ -243,11 +243,11 @@ def render_text(summary: dict) -> str:
     if summary.get("suh_table_3_1"):
         out.append("")
         out.append("Table 3.1, Suh original vs Monte Carlo tuning (thesis scenario; x,y,z = roll,pitch,yaw)")
-        out.append(f"{'tuning':12s} {'x':>7s} {'y':>7s} {'z':>7s} {'b_acc':>8s} {'b_gyro':>8s} {'cost':>7s}")
+        out.append(f"{'tuning':18s} {'x':>7s} {'y':>7s} {'z':>7s} {'b_acc':>8s} {'b_gyro':>8s} {'cost':>7s}")
         for k in ("original", "monte_carlo"):
             for label, row in (("ours", summary["suh_table_3_1"][k]), ("thesis", THESIS_SUH[k])):
                 a = row["attitude_rmse_deg"]
-                out.append(f"{k[:8] + ' ' + label:12s} " + " ".join(_f(a[x]) for x in AXES)
+                out.append(f"{k + ' ' + label:18s} " + " ".join(_f(a[x]) for x in AXES)
                            + f" {row['accel_bias_rmse']:8.4f} {row['gyro_bias_rmse']:8.4f} {row['cost']:7.2f}")
     for sc in SCENARIOS:
         if sc not in summary["position_rmse_m"]:
@@ -309,6 +309,8 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from quadsitl.replay_plot import wrap_breaks
+
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     for sc, d in plot_data.items():
@@ -317,8 +319,8 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
         for i, f in enumerate(FILTERS):
             for j, a in enumerate(AXES):
                 ax = axs[i, j]
-                ax.plot(t, d["euler_true_deg"][:, j], "k-", lw=1.0, label="true")
-                ax.plot(t, d["euler_est_deg"][f][:, j], "r--", lw=0.8, label=f)
+                ax.plot(t, wrap_breaks(d["euler_true_deg"][:, j]), "k-", lw=1.0, label="true")
+                ax.plot(t, wrap_breaks(d["euler_est_deg"][f][:, j]), "r--", lw=0.8, label=f)
                 ax.axvline(d["mission_start_s"], color="0.6", lw=0.6)
                 ax.set_ylabel(f"{f} {a}, deg")
                 if i == 0:
@@ -364,6 +366,8 @@ def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
     legend: where the error comes from (take-off, the pre-calibration compass, manoeuvres)."""
     import numpy as np
 
+    from quadsitl.replay_plot import wrap_breaks
+
     t = d["t_s"]
     m = t >= d["mission_start_s"]
     fig, axs = plt.subplots(3, 1, figsize=(13, 8.5), sharex=True)
@@ -373,7 +377,7 @@ def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
         for f in FILTERS:
             e = d["euler_err_deg"][f][:, j]
             rms = float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else float("nan")
-            ax.plot(t, e, "-", lw=0.7, color=colors[f],
+            ax.plot(t, wrap_breaks(e), "-", lw=0.7, color=colors[f],
                     label=f"{f}: RMSE {rms:.2f} (thesis {THESIS_ATT[sc][f][a]:.2f})")
         ax.axvline(d["mission_start_s"], color="0.6", lw=0.6)
         ax.axhline(0.0, color="k", lw=0.5)

@@ -72,11 +72,23 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
     done = 0
     if resume and cfg.results_path.exists():  # checked before any flight is simulated
         try:
-            done = sum(1 for k in tune.read_results(cfg.results_path)["trials"] if not k["key"].startswith("ref/"))
+            data = tune.read_results(cfg.results_path)
         except tune.TuneError as exc:
             close()
             click.echo(f"quadsitl tune: {exc}", err=True)
             sys.exit(2)
+        was, now = data.get("config") or {}, cfg.identity()
+        if was != now:
+            # before any flight: a search's draws depend on its whole configuration (the staged
+            # search's stages and DE's population follow the budget), so only the same one resumes
+            close()
+            diff = ", ".join(f"{k} {was.get(k)!r} (now {now.get(k)!r})" for k in sorted(set(was) | set(now))
+                             if was.get(k) != now.get(k))
+            click.echo(f"quadsitl tune: --resume: {cfg.results_path} was written with {diff}; a search's draws "
+                       "depend on its configuration: resume with the same options, or run without --resume to "
+                       "start afresh (that overwrites it)", err=True)
+            sys.exit(2)
+        done = sum(1 for k in data["trials"] if not k["key"].startswith("ref/"))
     n_methods = 2 if method == "both" else 1
     total = trials * n_methods
     from quadsitl.progress import progress as progress_bar
@@ -88,20 +100,32 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
         state["best"] = best
         bar.update(n, None if best is None else f"best {best['cost']:.5g}")
 
+    def flights_progress(n, of):
+        # before the first trial: each flight not in the cache is simulated once (a 250 s flight
+        # takes ~10 s), which used to be silent
+        if not as_json:
+            click.echo(f"\rquadsitl tune: simulating the flights for the cache: {n}/{of} ", err=True,
+                       nl=n == of)
+
     summary = None
     try:
         with bar:
             if done:
                 bar.update(min(done, total))
-            summary = tune.run_tune(cfg, ex, resume=resume, stop_after=stop_after, progress=progress)
+            summary = tune.run_tune(cfg, ex, resume=resume, stop_after=stop_after, progress=progress,
+                                    flights_progress=flights_progress)
     except tune._Stop:
         click.echo(f"quadsitl tune: stopped after {stop_after} new trials; {cfg.results_path} kept "
                    "(--resume to continue)", err=True)
         close()
         sys.exit(3)
     except KeyboardInterrupt:
-        click.echo(f"\nquadsitl tune: interrupted; trials so far kept in {cfg.results_path} "
-                   "(--resume to continue)", err=True)
+        if cfg.results_path.exists():
+            click.echo(f"\nquadsitl tune: interrupted; trials so far kept in {cfg.results_path} "
+                       "(--resume to continue)", err=True)
+        else:
+            click.echo("\nquadsitl tune: interrupted before the first trial (while the flights were simulated); "
+                       "no results to keep: the flights finished so far are in the cache", err=True)
         close()
         sys.exit(130)
     except tune.TuneError as exc:
@@ -109,7 +133,12 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
         raise click.ClickException(str(exc)) from None
     close()
     if not no_plots:
-        summary["plots"] = tune.plot_landscape(cfg, summary)
+        try:
+            summary["plots"] = tune.plot_landscape(cfg, summary)
+        except KeyboardInterrupt:
+            click.echo(f"\nquadsitl tune: interrupted while plotting; the results are complete in "
+                       f"{cfg.results_path} and {out_dir}/{summary['best_params_file']}", err=True)
+            sys.exit(130)
     before, after = summary["cost_before"], summary["cost_after"]
     best_file = f"{out_dir}/{summary['best_params_file']}"
     no_gain = None

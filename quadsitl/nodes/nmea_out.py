@@ -43,7 +43,7 @@ def check_budget(baud: int, config: NmeaConfig = DEFAULT_CONFIG, rate_hz: float 
     if need > have:
         lowest = need * BITS_PER_BYTE_8N1
         raise NmeaBudgetError(
-            f"baud {baud}: 8N1 carries {have:.0f} B/s but a second of GGA+VTG at {rate_hz:g} Hz "
+            f"--baud {baud}: 8N1 carries {have:.0f} B/s but a second of GGA+VTG at {rate_hz:g} Hz "
             f"takes up to {need:.0f} B (line time {need / have:.2f} s per second); the line "
             f"would fall behind and whole seconds would be dropped: use a baud of at least "
             f"{lowest:.0f} (4800 is the Lassen SQ's)")

@@ -129,7 +129,8 @@ class SimNode:
         if control_source not in ("truth", "estimate"):
             raise ValueError(f"control_source: expected 'truth' or 'estimate', got {control_source!r}")
         if control_source == "estimate" and (link is None or not lockstep):
-            raise ValueError("control_source 'estimate' needs an estimator link in lock-step")
+            raise ValueError("--control-source estimate needs an estimator link in lock-step (not --estimator "
+                             "none, not --no-lockstep): the controller flies on the answers")
         self.sim = sim
         self.link = link
         self.tlog = tlog
