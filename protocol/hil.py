@@ -146,6 +146,20 @@ def decode_hil_sensor(msg) -> tuple[ImuSample, MagSample | None, BaroSample | No
     return imu, mag, baro, bool(bits & RESET_BIT)
 
 
+# ----------------------------------------------------------------------------- the plan's mission start
+
+MISSION_START_NAME = "MIS_START"
+"""NAMED_VALUE_FLOAT the simulator sends with its first frame: s from that frame at which the
+plan's mission starts (take-off and settling done), the moment `fly` scores from; a replay of the
+recording scores from it by default. Estimators ignore it."""
+
+
+def encode_mission_start(mav: MAVLink, mission_start_s: float, time_usec: int):
+    time_usec = _check_time_usec(time_usec)
+    return dialect.MAVLink_named_value_float_message(time_boot_ms_of_frame(time_usec),
+                                                     MISSION_START_NAME.encode("ascii"), float(mission_start_s))
+
+
 # ----------------------------------------------------------------------------- HIL_GPS
 
 _G = _to("HIL_GPS")

@@ -104,6 +104,9 @@ class HilRecording:
     answers: dict
     stats: LogStats
     origin: tuple | None = None  # (lat deg, lon deg, alt m) of the first truth message
+    # s from the first frame at which the flight's plan starts its mission (take-off and
+    # settling done): the simulator's NAMED_VALUE_FLOAT MIS_START; None in older tlogs
+    mission_start_s: float | None = None
 
     kind = "hil-tlog"
 
@@ -134,10 +137,17 @@ def _read_hil(path: str, records) -> HilRecording:
     pending_truth: dict[int, object] = {}
     answers: dict = {}
     origin = None
+    mission_start = None
     counts = stats.counts
     for _, msg in records:
         t = msg.get_type()
-        if t == "HIL_SENSOR":
+        if t == "NAMED_VALUE_FLOAT":
+            name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else msg.name
+            if name.split("\0", 1)[0] == hil.MISSION_START_NAME and mission_start is None and math.isfinite(msg.value):
+                mission_start = float(msg.value)
+            else:
+                continue
+        elif t == "HIL_SENSOR":
             key = int(msg.time_usec)
             if key in frames:
                 stats.duplicate_frames += 1
@@ -179,7 +189,8 @@ def _read_hil(path: str, records) -> HilRecording:
             continue
         counts[t] = counts.get(t, 0) + 1
     ordered = [frames[k] for k in sorted(frames)]
-    return HilRecording(path=path, frames=ordered, answers=answers, stats=stats, origin=origin)
+    return HilRecording(path=path, frames=ordered, answers=answers, stats=stats, origin=origin,
+                        mission_start_s=mission_start)
 
 
 # ------------------------------------------------------------------------------ real logs

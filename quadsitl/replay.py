@@ -497,10 +497,23 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
     cfg = core_config if core_config is not None else CoreConfig()
     rec = open_recording(path, fmt)
     if isinstance(rec, HilRecording):
-        skip = 0.0 if skip_s is None else float(skip_s)
+        span = rec.frames[-1].imu.t_s - rec.frames[0].imu.t_s if rec.frames else 0.0
+        skip, note = 0.0 if skip_s is None else float(skip_s), None
+        if skip_s is None and rec.mission_start_s is not None:
+            # as fly scores the flight: from the plan's mission start, which the simulator records
+            if rec.mission_start_s < span:
+                skip = rec.mission_start_s
+                note = (f"scored from the plan's mission start, {skip:g} s (recorded by the simulator), as fly "
+                        "scores it; --skip 0 for the whole flight")
+            else:
+                note = (f"the recording ends before the plan's mission start ({rec.mission_start_s:g} s): scored "
+                        "over the whole flight, take-off included, as fly does")
         if rec.frames:
-            _check_window(rec.frames[-1].imu.t_s - rec.frames[0].imu.t_s, skip, until_s, False)
-        return replay_hil(rec, cfg, skip, progress, until_s)
+            _check_window(span, skip, until_s, False)
+        res = replay_hil(rec, cfg, skip, progress, until_s)
+        if note:
+            res.notes.insert(0, note)
+        return res
     imu_t = [e.t_s for e in rec.of_kind("imu")]
     if imu_t:
         _check_window(imu_t[-1] - imu_t[0], DEFAULT_SKIP_REAL_S if skip_s is None else float(skip_s), until_s,

@@ -276,10 +276,16 @@ def test_replay_of_a_live_flight_gives_the_same_estimates_bit_for_bit(tmp_path):
                            "--json", "--tlog", str(tlog)], check=True, capture_output=True, text=True, timeout=300,
                           cwd=tmp_path)
     flown = json.loads(live.stdout)
-    res = subprocess.run([sys.executable, "-m", "quadsitl.cli", "replay", str(tlog), "--json", "--quiet",
-                          "--skip", repr(flown["scored_from_s"])], capture_output=True, text=True, timeout=300)
+    # no --skip: the simulator records the plan's mission start in the tlog, and replay scores
+    # from it as fly does (here the 6 s flight ends before it: both score the whole flight)
+    res = subprocess.run([sys.executable, "-m", "quadsitl.cli", "replay", str(tlog), "--json", "--quiet"],
+                         capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     d = json.loads(res.stdout)
+    assert d["skip_s"] == flown["scored_from_s"] == 0.0 and "ends before the plan's mission start" in d["notes"][0]
+    for name, axes in flown["attitude_rmse_deg"].items():
+        for ax, v in axes.items():  # fly scores the float32 answers, replay its float64 estimates
+            assert d["attitude_rmse_deg"][name][ax] == pytest.approx(v, abs=1e-4), (name, ax)
     # the position scored as fly scores it: where the estimate says the vehicle is against where
     # it is (replay compared the estimator's local frame, whose origin is its first fix, with
     # the simulator's: metres off); equal to the wire's degE7 quantisation, 1.1 cm a step

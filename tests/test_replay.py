@@ -258,3 +258,41 @@ def test_plotted_angles_break_where_they_wrap():
     out = wrap_breaks(y)
     assert np.isnan(out[2, 0]) and np.isfinite(out[[0, 1, 3], 0]).all() and np.isfinite(out[:, 1]).all()
     assert np.array_equal(wrap_breaks(np.array([1.0, 2.0])), [1.0, 2.0])  # one axis, nothing to break
+
+
+def test_a_recorded_mission_start_is_where_replay_scores_from(tmp_path):
+    # the simulator's first frame carries NAMED_VALUE_FLOAT MIS_START (the plan's mission start,
+    # where fly scores from); replay takes it as its default --skip, and an explicit one wins
+    from sitl.scenario import load_scenario
+    from sitl.simulation import Simulation
+
+    from protocol.logsource import open_log
+    from quadsitl.nodes.sim_node import SimNode
+
+    def record(path, mission_start_s=None):
+        sim = Simulation(load_scenario("hover").replace(duration_s=2.0))
+        sn = SimNode(sim)
+        with TlogWriter(path) as w:
+            while not sim.done:
+                fr = sim.sense()
+                t_us = int(round(fr.imu.t_s * 1e6))
+                packets = sn._encode_frame(fr)[1]
+                if mission_start_s is not None and fr.index == 0:  # the annotation rewritten
+                    packets = packets[:-1] + [encode(sn.mav, hil.encode_mission_start(sn.mav, mission_start_s, t_us))]
+                for p in packets:
+                    w.write(t_us, p)
+                sim.advance(None)
+        return sim.plan.mission_start_s
+
+    path = tmp_path / "m.tlog"
+    planned = record(path)
+    rec = open_log(str(path))
+    assert rec.mission_start_s == pytest.approx(planned, abs=1e-6) and planned > 2.0
+    # a 2 s recording ends before the hover plan's mission start: the whole flight, said so
+    res = replay(str(path), CFG)
+    assert res.skip_s == 0.0 and "ends before the plan's mission start" in res.notes[0]
+    # a mission start inside the recording is the default skip; an explicit --skip wins
+    record(path, 1.0)
+    res = replay(str(path), CFG)
+    assert res.skip_s == 1.0 and res.notes[0].startswith("scored from the plan's mission start, 1 s")
+    assert replay(str(path), CFG, skip_s=0.5).skip_s == 0.5

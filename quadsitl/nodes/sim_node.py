@@ -161,6 +161,11 @@ class SimNode:
         if frame.gps is not None:
             packets.append(encode(self.mav, hil.encode_hil_gps(self.mav, frame.gps, t_us)))
         packets.append(encode(self.mav, hil.encode_hil_state_quaternion(self.mav, frame.truth, t_us)))
+        if frame.index == 0:
+            # where the plan's mission starts, for whoever replays the recording (fly scores from it)
+            plan = getattr(self.sim, "plan", None)
+            if plan is not None:
+                packets.append(encode(self.mav, hil.encode_mission_start(self.mav, plan.mission_start_s, t_us)))
         return b"".join(packets), packets
 
     def _record(self, t_us: int, packets) -> None:
