@@ -296,3 +296,16 @@ def test_a_magnet_on_the_sensor_does_not_snap_madgwick_s_heading():
     published = _read_published("madgwick")["trials"][MAGNET_TRIAL]["tagp_parameters"]["total_rmse_deg"]
     r = broad.evaluate_trial(DATA / f"{MAGNET_TRIAL}.mat", filters=("madgwick",))
     assert r["rmse"]["madgwick"]["total_rmse_deg"] < published
+
+
+@NEEDS_DATA
+def test_the_issue_s_broad_target_on_every_trial_we_hold():
+    """Issue 3's real-data target, asserted where it can fail: our best filter (Madgwick, with
+    its defaults) beats BROAD's published Madgwick mean total RMSE on the same trials. It had
+    silently gone from 5.32 to 9.16 deg (session 8 -> 11) while only `quadsitl broad` could see
+    it; the whole trials with one filter take about 7 s."""
+    paths = broad.trial_paths(DATA)
+    if len(paths) < 12:
+        pytest.skip(f"{len(paths)} of the 12 BROAD trials in {DATA} (see ../shared/data/ORIGINS.md)")
+    s = broad.summarize([broad.evaluate_trial(p, filters=("madgwick",)) for p in paths], DATA)
+    assert s["target"]["best_filter"] == "madgwick" and s["target"]["met"], s["target"]
