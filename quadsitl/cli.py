@@ -158,19 +158,22 @@ def _load_scenario(name: str, duration: float | None, seed: int | None):
     return sc
 
 
-def _progress_printer(total_s: float, enabled: bool):
+def _progress_printer(total_s: float, enabled: bool, label: str = ""):
+    """A progress line on stderr, redrawn in place; ``label`` leads it (e.g. which of several
+    flights this is)."""
     if not enabled:
         return None
     import time
 
     t0 = time.monotonic()
+    lead = f"  {label}: " if label else "  "
 
     def show(t_s: float) -> None:
         wall = time.monotonic() - t0
         rtf = t_s / wall if wall > 0 else float("inf")
         left = (total_s - t_s) / rtf if rtf > 0 else 0.0
         click.echo(
-            f"\r  {t_s:7.1f} / {total_s:.1f} s simulated, {rtf:6.1f}x real time, ~{left:5.0f} s left ",
+            f"\r{lead}{t_s:7.1f} / {total_s:.1f} s simulated, {rtf:6.1f}x real time, ~{left:5.0f} s left ",
             err=True,
             nl=False,
         )
@@ -192,15 +195,19 @@ class _Main(click.Group):
         return super().get_command(ctx, cmd_name)
 
 
-@click.group(cls=_Main, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.group(cls=_Main, invoke_without_command=True,
+             context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(package_name="quadsitl")
-def main():
+@click.pass_context
+def main(ctx):
     """quadsitl: a lock-stepped quadrotor software-in-the-loop bench for state estimation.
 
     `sim` runs the physics and sends its sensors as MAVLink HIL_SENSOR / HIL_GPS; `estimate`
     runs the thesis filters on them and answers; `fly` runs both in lock-step and scores the
     filters. SI units everywhere except where an option's help says otherwise.
     """
+    if ctx.invoked_subcommand is None:  # `quadsitl` alone: the help, and success (click exits 2)
+        click.echo(ctx.get_help())
 
 
 @main.command()

@@ -229,3 +229,10 @@ def test_every_message_names_the_option_it_is_about():
                       (["nmea", "--port", "pty", "--baud", "600"], "--baud 600")):
         r = _run(args)
         assert r.exit_code == 2 and opt in r.output and "Traceback" not in r.output, (args, r.output)
+
+
+def test_quadsitl_alone_prints_its_help_and_succeeds():
+    r = _run([])
+    assert r.exit_code == 0 and "Usage:" in r.output and "fly" in r.output and "replay" in r.output
+    r = _run(["nosuch"])
+    assert r.exit_code == 2 and "No such command" in r.output

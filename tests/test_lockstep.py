@@ -434,3 +434,18 @@ def test_the_estimator_records_its_two_links_apart(tmp_path):
     assert sensor["HIL_SENSOR"] == 1000 and "HEARTBEAT" not in sensor and sensor_loss == 0
     # the face's own: heartbeats at 1 Hz of wall time, its streams; nothing of the sensor link
     assert gcs.get("HEARTBEAT", 0) >= 1 and "ATTITUDE" in gcs and "HIL_SENSOR" not in gcs and gcs_loss == 0
+
+
+def test_each_primary_flies_each_filter_and_keeps_every_flight(tmp_path):
+    import json
+
+    res = subprocess.run([sys.executable, "-m", "quadsitl.cli", "fly", "--scenario", "hover", "--duration", "3",
+                          "--attitude", "dcm,madgwick", "--each-primary", "--json", "--tlog", str(tmp_path / "e.tlog")],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    m = json.loads(res.stdout)
+    assert set(m["tracking_rmse_m_by_primary"]) == set(m["flights_by_primary"]) == {"dcm", "madgwick"}
+    for name, flight in m["flights_by_primary"].items():
+        assert flight["primary"] == name and flight["tracking_rmse_m"] == m["tracking_rmse_m_by_primary"][name]
+    # the controller flew on a different estimate each time: the two tracks differ
+    assert m["tracking_rmse_m_by_primary"]["dcm"] != m["tracking_rmse_m_by_primary"]["madgwick"]

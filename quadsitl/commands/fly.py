@@ -228,7 +228,8 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
     results = []
     try:
         for i, order in enumerate(runs):
-            progress = _progress_printer(sc.duration_s, not quiet and not as_json)
+            label = f"flight {i + 1} of {len(runs)}, primary {order[0]}" if len(runs) > 1 else ""
+            progress = _progress_printer(sc.duration_s, not quiet and not as_json, label)
             sim, node, stats, interrupted = fly_once(sc, ",".join(order), position, declination, gps_accel, control_source,
                                         speed, tlog_path if i == 0 else None, progress, placement=placement, gcs=gcs,
                                         gps_source=gps_source, params_files=params_files, tuning=tuning,
@@ -256,6 +257,8 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
     main = dict(results[0])
     if each_primary:
         main["tracking_rmse_m_by_primary"] = {r["primary"]: r["tracking_rmse_m"] for r in results}
+        # every flight's own figures (each filter flew one): the top level is the first's
+        main["flights_by_primary"] = {r["primary"]: r for r in results}
     if as_json:
         click.echo(json_text(main, indent=2))
         if any(r.get("interrupted") for r in results):
