@@ -696,12 +696,15 @@ class StreamingAttitudeFilter:
             self._heading_known = False
             self._stale_refused = self._t_mag_seen > self._t_field
             c["heading_stale"] += 1
+        prev_seen = self._t_mag_seen
         if m is not None:
             self._t_mag_seen = t
         gated = False
-        if self._aligned and not self._heading_known and self._stale_refused and m is not None:
-            # stale because the gate refused a disturbed field (a magnet near the sensor), not
-            # because the compass went away: the first sample the gate passes again is the
+        if (self._aligned and not self._heading_known and self._stale_refused and m is not None
+                and t - prev_seen < MAG_STALE_S):
+            # stale because the gate refused a disturbed field (a magnet near the sensor) and
+            # samples are still coming (the last one under MAG_STALE_S ago), not because the
+            # compass went away: the first sample the gate passes again is the
             # compass's word, but no better than any other (BROAD's attached-magnet trial: the
             # turn onto it put Madgwick's heading 46 deg off). It corrects at the filter's own
             # gain, as before the outage; no turn

@@ -190,8 +190,13 @@ class ParamTable:
             return SetResult.NOT_INTEGER
         if not spec.min <= value <= spec.max:
             return SetResult.OUT_OF_RANGE
-        if self.validate is not None and not self.validate(name, self._stored(spec, round(value) if spec.is_integer else value)):
-            return SetResult.REFUSED
+        if self.validate is not None:
+            try:
+                ok = self.validate(name, self._stored(spec, round(value) if spec.is_integer else value))
+            except Exception:  # noqa: BLE001 - an owner's check that fails refuses; the set is still answered
+                ok = False
+            if not ok:
+                return SetResult.REFUSED
         return SetResult.ACCEPTED
 
     def set(self, name: str, value: float, param_type: int | None = None) -> str:
@@ -677,7 +682,8 @@ class VehicleFace:
             return [self._ack(msg, self._mode_result(msg.param1, msg.param2))]
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             # the estimator does not command the motors: it is armed while the vehicle flies
-            # (the heartbeat says so); asking for what holds is accepted, anything else denied
+            # (the heartbeat says so); arming it then is accepted (it holds), and everything
+            # else (disarming, or arming before the flight) is denied, not ours to do
             armed = self._last.armed if self._last is not None else False
             want = msg.param1 == 1
             self.stats.arming_requests += 1

@@ -288,12 +288,14 @@ def _finite_vec(*xs) -> np.ndarray:
     return np.array([float(x) for x in xs], dtype=float)
 
 
-def _gps_fix(t_s, fix_type, lat, lon, alt, speed, course_deg, vd, eph_m, sats, hdop) -> GpsFix:
+def _gps_fix(t_s, fix_type, lat, lon, alt, speed, course_deg, vd, eph_m, sats, hdop, epv_m=None) -> GpsFix:
+    """``epv_m`` None: 1.5 ``eph_m`` (the NMEA path's VDOP / HDOP)."""
     c = math.radians(course_deg)
     v_n = np.array([speed * math.cos(c), speed * math.sin(c), vd], dtype=float)
     return GpsFix(
         t_s=t_s, fix_type=int(fix_type), lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt), v_n=v_n,
-        eph_m=float(eph_m), epv_m=float(1.5 * eph_m), satellites=int(sats), hdop=float(hdop),
+        eph_m=float(eph_m), epv_m=float(1.5 * eph_m if epv_m is None else epv_m), satellites=int(sats),
+        hdop=float(hdop),
     )
 
 
@@ -387,10 +389,12 @@ def _read_mavlink(path: str, reader: TlogReader) -> SensorStream:
             # as on the NMEA path (which has only the HDOP too)
             hdop = units.FIELDS["GPS_RAW_INT"]["eph"].from_wire(msg.eph)
             h_acc_mm = getattr(msg, "h_acc", 0) or 0
+            v_acc_mm = getattr(msg, "v_acc", 0) or 0
             eph = h_acc_mm / 1000.0 if h_acc_mm > 0 else hdop * UERE_M
             fix = _gps_fix(
                 t_s, msg.fix_type, units.e7_to_deg(msg.lat), units.e7_to_deg(msg.lon), units.mm_to_m(msg.alt),
                 vel, cog, float("nan"), eph, msg.satellites_visible, hdop,
+                epv_m=v_acc_mm / 1000.0 if v_acc_mm > 0 else None,
             )
             events.append(LogEvent(t_s, "gps", fix))
         else:

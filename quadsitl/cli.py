@@ -62,9 +62,11 @@ def jsonable(x):
     import numpy as np
 
     if isinstance(x, dict):
-        return {k: jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
+        return {(k if isinstance(k, str) else str(jsonable(k))): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, set, frozenset)):
         return [jsonable(v) for v in x]
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
     if isinstance(x, np.ndarray):
         return jsonable(x.tolist())
     if isinstance(x, (bool, np.bool_)):
@@ -97,10 +99,12 @@ def check_output_file(path: str | None, option: str, prog: str) -> None:
         why = f"not a directory: {os.path.dirname(path)}"
     elif not os.access(folder, os.W_OK):
         why = f"cannot write in {os.path.dirname(path) or '.'}"
-    else:
+    elif not os.path.lexists(path) or (os.path.isfile(path) and not os.path.islink(path)):
         # the folder says yes; the file system may still say no (/proc, a read-only mount, an
-        # existing file without write permission): ask it, leaving no file behind
-        existed = os.path.exists(path)
+        # existing file without write permission): ask it, leaving no file behind. Only a new
+        # path or a regular file: opening a FIFO blocks (and hands its reader an EOF), and a
+        # dangling link would create its target
+        existed = os.path.lexists(path)
         try:
             with open(path, "ab"):
                 pass

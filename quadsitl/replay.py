@@ -129,7 +129,8 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
             est_e[name][i] = quat_to_euler(out.attitude[name])
         if fr.truth is not None:
             true_e[i] = quat_to_euler(fr.truth.q_nb)
-            if fr.imu.t_s - t0 >= skip_s and (until_s is None or fr.imu.t_s - t0 <= until_s):
+            rel = fr.imu.t_s - t0  # 1 ns of slack: a skip computed as k * dt lands on frame k
+            if rel >= skip_s - 1e-9 and (until_s is None or rel <= until_s + 1e-9):
                 for name in names:
                     att_err[name][i] = wrap_pi(est_e[name][i] - true_e[i])
                 scored[i] = True
@@ -476,11 +477,16 @@ class NothingToScore(ValueError):
 
 
 def _check_window(span_s: float, skip_s: float, until_s: float | None, default_skip: bool) -> None:
-    if span_s <= skip_s:
-        how = (f"the default --skip {skip_s:g} s for real logs (their first seconds are the vehicle at rest "
-               "and the autopilot's own start)" if default_skip else f"--skip {skip_s:g} s")
+    """A sample at ``t`` (s from the first) is scored when ``skip_s <= t <= until_s``: refuse a
+    window that holds none of ``[0, span_s]``."""
+    how = (f"the default --skip {skip_s:g} s for real logs (their first seconds are the vehicle at rest "
+           "and the autopilot's own start)" if default_skip else f"--skip {skip_s:g} s")
+    if span_s < skip_s:
         raise NothingToScore(f"nothing to score: the recording spans {span_s:.1f} s of IMU samples, all of it "
                              f"inside {how}; give --skip below {span_s:.1f}")
+    if until_s is not None and until_s < skip_s:
+        raise NothingToScore(f"nothing to score: --until {until_s:g} s ends before {how}"
+                             + ("; give a smaller --skip" if default_skip else ""))
 
 
 def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = None, fmt: str = "auto",
@@ -500,9 +506,15 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
         span = rec.frames[-1].imu.t_s - rec.frames[0].imu.t_s if rec.frames else 0.0
         skip, note = 0.0 if skip_s is None else float(skip_s), None
         if skip_s is None and rec.mission_start_s is not None:
-            # as fly scores the flight: from the plan's mission start, which the simulator records
-            if rec.mission_start_s < span:
-                skip = rec.mission_start_s
+            # as fly scores the flight: from the plan's mission start, which the simulator records,
+            # on fly's frame (the nearest, k0 = round(start / dt))
+            dt = rec.frames[1].imu.t_s - rec.frames[0].imu.t_s if len(rec.frames) > 1 else 0.0
+            start = round(rec.mission_start_s / dt) * dt if dt > 0 else rec.mission_start_s
+            if until_s is not None and until_s < start:
+                note = (f"--until {until_s:g} s ends before the plan's mission start ({start:g} s, where fly scores "
+                        "from): scored from the first frame")
+            elif start <= span:
+                skip = start
                 note = (f"scored from the plan's mission start, {skip:g} s (recorded by the simulator), as fly "
                         "scores it; --skip 0 for the whole flight")
             else:

@@ -855,13 +855,15 @@ def run_tune(cfg: TuneConfig, executor, resume: bool = False, stop_after=None, p
     out = Path(cfg.out_dir)
     flights = flight_specs(cfg.seed, cfg.flights, cfg.duration_s, cfg.cache_dir or (out / "cache"))
     # simulate each flight once, in parallel, before any trial
-    missing = sum(1 for fl in flights if not cache_path(fl).exists())
-    if flights_progress is not None and missing:
-        flights_progress(0, missing)
-    for i, f in enumerate([executor.submit(prepare_flight, fl) for fl in flights]):
+    missing = [not cache_path(fl).exists() for fl in flights]
+    if flights_progress is not None and any(missing):
+        flights_progress(0, sum(missing))
+    done = 0
+    for was_missing, f in zip(missing, [executor.submit(prepare_flight, fl) for fl in flights]):
         f.result()
-        if flights_progress is not None and missing:
-            flights_progress(min(i + 1, missing), missing)
+        if was_missing and flights_progress is not None:
+            done += 1
+            flights_progress(done, sum(missing))
     run = Runner(cfg, executor, flights, resume, stop_after, progress)
     name = cfg.filter
     refs = {"default": default_values(name, cfg.cost)}

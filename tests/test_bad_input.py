@@ -67,6 +67,15 @@ def test_a_tlog_that_cannot_be_written_is_refused_first(tmp_path, args):
     check_output_file(str(keep), "--tlog", "test")
     check_output_file(str(tmp_path / "new.tlog"), "--tlog", "test")
     assert keep.read_bytes() == b"x" and not (tmp_path / "new.tlog").exists()
+    # not probed: a FIFO (opening it would block, and hand a reader an EOF) and a dangling link
+    # (the probe would create its target and remove the link); both returned from at once
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    check_output_file(str(fifo), "--tlog", "test")
+    link = tmp_path / "link.tlog"
+    link.symlink_to(tmp_path / "target.tlog")
+    check_output_file(str(link), "--tlog", "test")
+    assert link.is_symlink() and not (tmp_path / "target.tlog").exists()
 
 
 def test_other_output_paths_are_checked_before_the_work(tmp_path):

@@ -271,13 +271,13 @@ def test_json_output_writes_an_unscored_trials_nan_as_null():
     from quadsitl.cli import json_text
 
     doc = {"mean": {"dcm": _m(1.0, 0.5, 0.5)}, "trials": {"B": {"dcm": _m(math.nan, math.nan, math.nan)}},
-           "unscored_trials": ["B"], "x": [math.inf, 2.0], "np": [np.float32(np.nan), np.arange(2), np.bool_(True)]}
+           "unscored_trials": ["B"], "x": [math.inf, 2.0], "np": [np.float32(np.nan), np.arange(2), np.bool_(True)], "keys": {np.int64(3): 1.0, 2: {5}}}
     text = json_text(doc)  # json.dumps(allow_nan=False) inside: raises on any NaN left
     back = json.loads(text)
     assert back["trials"]["B"]["dcm"] == {"total_rmse_deg": None, "heading_rmse_deg": None,
                                           "inclination_rmse_deg": None}
     assert back["mean"]["dcm"] == _m(1.0, 0.5, 0.5) and back["x"] == [None, 2.0]
-    assert back["np"] == [None, [0, 1], True]
+    assert back["np"] == [None, [0, 1], True] and back["keys"] == {"3": 1.0, "2": [5]}
 
 
 MAGNET_TRIAL = "34_disturbed_attached_magnet_3cm"

@@ -362,6 +362,10 @@ def test_a_value_the_owner_refuses_is_answered_with_the_value_in_force():
     assert table.rejected[SetResult.REFUSED] == 1 and changes == []
     r = gcs.decode(face.handle(gcs.msg(M.MAVLink_param_set_message(1, 1, b"AHRS_PRIMARY", 2.0, M.MAV_PARAM_TYPE_REAL32)), 0))
     assert [(m.param_id, m.param_value) for m in r] == [("AHRS_PRIMARY", 2.0)] and changes == [("AHRS_PRIMARY", 2)]
+    # an owner's check that fails is a refusal, still answered with the value in force
+    table.validate = lambda n, v: {}[n]
+    r = gcs.decode(face.handle(gcs.msg(M.MAVLink_param_set_message(1, 1, b"AHRS_PRIMARY", 1.0, M.MAV_PARAM_TYPE_REAL32)), 0))
+    assert [(m.param_id, m.param_value) for m in r] == [("AHRS_PRIMARY", 2.0)] and table.rejected[SetResult.REFUSED] == 2
     # an owner that had to undo a change puts the value back and announces it
     table.restore("AHRS_PRIMARY", 1)
     r = gcs.decode([face.param_value_packet("AHRS_PRIMARY")])

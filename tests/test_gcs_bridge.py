@@ -35,10 +35,10 @@ class _Link:
         return msgs
 
 
-def _flying(attitude=("dcm", "madgwick"), frames=5):
+def _flying(attitude=("dcm", "madgwick"), frames=5, tlog=None):
     core = EstimatorCore(CoreConfig(attitude=attitude, declination_deg=2.5))
     link = _Link()
-    bridge = GcsBridge([link])
+    bridge = GcsBridge([link], tlog=tlog)
     node = EstimateNode(core, None, face=bridge)
     sim = Simulation(load_scenario("hover").replace(duration_s=3.0))
     sn = SimNode(sim)
@@ -88,8 +88,11 @@ def test_a_primary_that_is_not_running_is_refused_in_the_answer():
     assert node.primary == "madgwick" and bridge.applied == 1 and bridge.refused == 0
 
 
-def test_a_change_the_core_had_to_undo_is_announced(monkeypatch):
-    core, node, bridge, link, step = _flying(attitude=("dcm", "madgwick"))
+def test_a_change_the_core_had_to_undo_is_announced(monkeypatch, tmp_path):
+    from protocol.tlog import TlogWriter
+
+    tlog = TlogWriter(tmp_path / "gcs.tlog")
+    core, node, bridge, link, step = _flying(attitude=("dcm", "madgwick"), tlog=tlog)
     gcs = Gcs()
     # a check that lets through what the core then cannot apply (the path a future parameter
     # without a check of its own would take)
@@ -103,6 +106,16 @@ def test_a_change_the_core_had_to_undo_is_announced(monkeypatch):
     assert bridge.refused == 1 and node.primary == "dcm" and bridge.face.params["AHRS_PRIMARY"] == 0
     # the undo goes out on the link: the ground station's last word is the value in force
     assert _param_values(gcs, link.sent)[0] == ("AHRS_PRIMARY", 0.0)
+    # and into the ground-station link's recording, which pymavlink reads without a gap
+    tlog.close()
+    from pymavlink import mavutil
+
+    log = mavutil.mavlogfile(str(tmp_path / "gcs.tlog"))
+    values = []
+    while (m := log.recv_msg()) is not None:
+        if m.get_type() == "PARAM_VALUE":
+            values.append(m.param_value)
+    assert values == [3.0, 0.0] and log.mav_loss == 0
 
 
 def test_zero_compass_offsets_go_out_as_plus_zero():

@@ -272,17 +272,18 @@ def test_replay_of_a_live_flight_gives_the_same_estimates_bit_for_bit(tmp_path):
     import json
 
     tlog = tmp_path / "live.tlog"
-    live = subprocess.run([sys.executable, "-m", "quadsitl.cli", "fly", "--scenario", "hover", "--duration", "6",
+    live = subprocess.run([sys.executable, "-m", "quadsitl.cli", "fly", "--scenario", "hover", "--duration", "14",
                            "--json", "--tlog", str(tlog)], check=True, capture_output=True, text=True, timeout=300,
                           cwd=tmp_path)
     flown = json.loads(live.stdout)
     # no --skip: the simulator records the plan's mission start in the tlog, and replay scores
-    # from it as fly does (here the 6 s flight ends before it: both score the whole flight)
+    # from it as fly does (the hover plan's 12.38 s; fly's first scored frame, 12.376 s)
     res = subprocess.run([sys.executable, "-m", "quadsitl.cli", "replay", str(tlog), "--json", "--quiet"],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     d = json.loads(res.stdout)
-    assert d["skip_s"] == flown["scored_from_s"] == 0.0 and "ends before the plan's mission start" in d["notes"][0]
+    assert d["skip_s"] == pytest.approx(flown["scored_from_s"]) and flown["scored_from_s"] > 12.0
+    assert d["notes"][0].startswith("scored from the plan's mission start")
     for name, axes in flown["attitude_rmse_deg"].items():
         for ax, v in axes.items():  # fly scores the float32 answers, replay its float64 estimates
             assert d["attitude_rmse_deg"][name][ax] == pytest.approx(v, abs=1e-4), (name, ax)
@@ -291,7 +292,7 @@ def test_replay_of_a_live_flight_gives_the_same_estimates_bit_for_bit(tmp_path):
     # the simulator's: metres off); equal to the wire's degE7 quantisation, 1.1 cm a step
     for ax in ("north", "east", "down"):
         assert d["position_rmse_m"][ax] == pytest.approx(flown["position_rmse_m"][ax], abs=0.01), ax
-    assert d["frames"] == 1500 and d["answers"]["frames_answered"] == 1500
+    assert d["frames"] == 3500 and d["answers"]["frames_answered"] == 3500
     assert d["answers"]["frames_differing"] == 0, d["answers"]
     assert {"1:ATTITUDE_QUATERNION", "201:ATTITUDE_QUATERNION", "204:ATTITUDE_QUATERNION"} <= set(
         d["answers"]["per_component"])

@@ -170,3 +170,32 @@ def test_a_field_the_gate_refused_is_not_snapped_onto_when_it_passes_again(name)
     assert f.counters["mag_rejected"] == 500 and f.counters["heading_stale"] == 1
     assert f.counters["heading_late"] == 0
     assert np.degrees(err).max() < 1.0
+
+
+@pytest.mark.parametrize("name", ["dcm", "madgwick"])
+def test_a_compass_that_goes_silent_after_a_refused_sample_still_gets_the_turn(name):
+    """The other side of the rule above (the session-11 review's case): one refused sample and
+    then 40 s of silence is a compass that went away, not a disturbed one; with a 1 deg/s
+    vertical gyro bias the heading has drifted 35 deg when it comes back, and the first sample
+    turns it onto the field at once (heading_late), instead of the filter's slow gain."""
+    n = 12500  # 50 s
+    t = np.arange(n) * DT
+    q = np.tile(F.quat_from_euler(0.0, 0.0, 1.0), (n, 1))
+    imu = synth_imu(t, q)
+    gyro = imu.gyro_b + np.array([0.0, 0.0, np.radians(1.0)])
+    mag = imu.mag_b.copy()
+    keep = np.zeros(n, bool)
+    keep[:1000:4] = True  # 4 s of compass
+    keep[1000] = True  # one garbage sample, then silence
+    keep[11000::4] = True  # back after 40 s
+    mag[1000] = mag[1000] + 0.6 * np.linalg.norm(mag[0]) * np.array([1.0, 0.0, 0.0])
+    mag[~keep] = np.nan
+    cls, params = FILTERS[name]
+    f = cls(params(mag_norm_tol=0.2, mag_dip_tol_rad=np.radians(10.0)), q0=imu.q_nb[0])
+    for k in range(n):
+        f.update(gyro[k], imu.accel_b[k], None if np.isnan(mag[k, 0]) else mag[k], imu.dt[k])
+        if k == 11000 + 100:  # 0.4 s after the return
+            err = abs(float(heading_error(f.q_nb[None, :], q[k:k + 1])[0]))
+    assert f.counters["heading_stale"] == 1 and f.counters["heading_late"] == 1
+    # the turn projects the field through the (right) tilt: at most the gyro drift of 0.4 s after
+    assert np.degrees(err) < 1.0

@@ -260,39 +260,60 @@ def test_plotted_angles_break_where_they_wrap():
     assert np.array_equal(wrap_breaks(np.array([1.0, 2.0])), [1.0, 2.0])  # one axis, nothing to break
 
 
-def test_a_recorded_mission_start_is_where_replay_scores_from(tmp_path):
-    # the simulator's first frame carries NAMED_VALUE_FLOAT MIS_START (the plan's mission start,
-    # where fly scores from); replay takes it as its default --skip, and an explicit one wins
+def _record_hover(path, mission_start_s=None):
+    """A 2 s hover tlog as the simulator writes it (no answers); ``mission_start_s`` rewrites
+    the MIS_START its first frame carries. Returns the plan's own mission start."""
     from sitl.scenario import load_scenario
     from sitl.simulation import Simulation
 
-    from protocol.logsource import open_log
     from quadsitl.nodes.sim_node import SimNode
 
-    def record(path, mission_start_s=None):
-        sim = Simulation(load_scenario("hover").replace(duration_s=2.0))
-        sn = SimNode(sim)
-        with TlogWriter(path) as w:
-            while not sim.done:
-                fr = sim.sense()
-                t_us = int(round(fr.imu.t_s * 1e6))
-                packets = sn._encode_frame(fr)[1]
-                if mission_start_s is not None and fr.index == 0:  # the annotation rewritten
-                    packets = packets[:-1] + [encode(sn.mav, hil.encode_mission_start(sn.mav, mission_start_s, t_us))]
-                for p in packets:
-                    w.write(t_us, p)
-                sim.advance(None)
-        return sim.plan.mission_start_s
+    sim = Simulation(load_scenario("hover").replace(duration_s=2.0))
+    sn = SimNode(sim)
+    with TlogWriter(path) as w:
+        while not sim.done:
+            fr = sim.sense()
+            t_us = int(round(fr.imu.t_s * 1e6))
+            packets = sn._encode_frame(fr)[1]
+            if mission_start_s is not None and fr.index == 0:  # the annotation rewritten
+                packets = packets[:-1] + [encode(sn.mav, hil.encode_mission_start(sn.mav, mission_start_s, t_us))]
+            for p in packets:
+                w.write(t_us, p)
+            sim.advance(None)
+    return sim.plan.mission_start_s
+
+
+def test_a_recorded_mission_start_is_where_replay_scores_from(tmp_path):
+    # the simulator's first frame carries NAMED_VALUE_FLOAT MIS_START (the plan's mission start,
+    # where fly scores from); replay takes it as its default --skip, and an explicit one wins
+    from protocol.logsource import open_log
 
     path = tmp_path / "m.tlog"
-    planned = record(path)
+    planned = _record_hover(path)
     rec = open_log(str(path))
     assert rec.mission_start_s == pytest.approx(planned, abs=1e-6) and planned > 2.0
     # a 2 s recording ends before the hover plan's mission start: the whole flight, said so
     res = replay(str(path), CFG)
     assert res.skip_s == 0.0 and "ends before the plan's mission start" in res.notes[0]
-    # a mission start inside the recording is the default skip; an explicit --skip wins
-    record(path, 1.0)
+    # a mission start inside the recording is the default skip, on fly's frame (the nearest:
+    # 1.001 s is frame 250 at 4 ms, 1.000 s); an explicit --skip wins
+    _record_hover(path, 1.001)
     res = replay(str(path), CFG)
-    assert res.skip_s == 1.0 and res.notes[0].startswith("scored from the plan's mission start, 1 s")
+    assert res.skip_s == pytest.approx(1.0) and res.notes[0].startswith("scored from the plan's mission start, 1 s")
+    assert res.compared_samples == 500 - 250  # frames 250..499
     assert replay(str(path), CFG, skip_s=0.5).skip_s == 0.5
+    # an --until before the mission start scores from the first frame, said so (it scored nothing)
+    res = replay(str(path), CFG, until_s=0.5)
+    assert res.skip_s == 0.0 and res.compared_samples == 126 and "--until 0.5 s ends before" in res.notes[0]
+
+
+def test_the_scoring_window_is_refused_only_when_it_holds_no_sample():
+    from quadsitl.replay import NothingToScore, _check_window
+
+    _check_window(0.0, 0.0, None, False)  # one frame at t = 0 is scored by a 0 s skip
+    _check_window(20.0, 20.0, None, False)  # the last frame lies on the skip
+    _check_window(20.0, 5.0, 5.0, False)
+    with pytest.raises(NothingToScore, match="spans 20.0 s"):
+        _check_window(20.0, 20.5, None, False)
+    with pytest.raises(NothingToScore, match="--until 20 s ends before the default --skip 30 s"):
+        _check_window(100.0, 30.0, 20.0, True)

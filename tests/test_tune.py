@@ -252,3 +252,24 @@ def test_ctrl_c_before_the_first_trial_does_not_claim_kept_trials(tmp_path, monk
     assert res.exit_code == 130 and seen and not seen[0].exists()
     assert "before the first trial" in res.output and "trials so far kept" not in res.output
     assert "simulating the flights for the cache: 0/2" in res.output
+
+
+def test_the_cache_progress_counts_only_the_flights_it_simulates(tmp_path, cache_dir, flights):
+    # the review's case: [cached, missing] used to print "1/1" before the missing one was flown
+    import shutil
+
+    mine = tmp_path / "cache"
+    shutil.copytree(cache_dir, mine)
+    specs = tune.flight_specs(3, 2, DURATION, mine)  # --seed 3: flights the copied cache may lack
+    tune.prepare_flight(specs[0])
+    tune.cache_path(specs[1]).unlink(missing_ok=True)  # whatever other tests cached: this one is missing
+    calls = []
+    cfg = tune.TuneConfig(filter="dcm", trials=5, seed=3, flights=2, duration_s=DURATION, method="staged",
+                          out_dir=str(tmp_path / "o"), cache_dir=str(mine))
+    ex, close = tune.make_executor("local", 1)
+    try:
+        tune.run_tune(cfg, ex, flights_progress=lambda n, of: calls.append((n, of, tune.cache_path(specs[1]).exists())))
+    finally:
+        close()
+    # one missing flight: 0/1 before it exists, 1/1 once it does
+    assert calls == [(0, 1, False), (1, 1, True)]

@@ -107,6 +107,13 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
             click.echo(f"\rquadsitl tune: simulating the flights for the cache: {n}/{of} ", err=True,
                        nl=n == of)
 
+    def _stamp():
+        try:
+            return cfg.results_path.stat().st_mtime_ns
+        except OSError:
+            return None
+
+    before = _stamp()  # a results file of an earlier run is not this run's trials
     summary = None
     try:
         with bar:
@@ -120,7 +127,7 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
         close()
         sys.exit(3)
     except KeyboardInterrupt:
-        if cfg.results_path.exists():
+        if _stamp() is not None and (resume or _stamp() != before):
             click.echo(f"\nquadsitl tune: interrupted; trials so far kept in {cfg.results_path} "
                        "(--resume to continue)", err=True)
         else:

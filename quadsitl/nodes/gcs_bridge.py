@@ -102,6 +102,7 @@ class GcsBridge:
         # answers under another sequence counter (mavlogdump would count the interleaving as
         # loss) and a GLOBAL_POSITION_INT stream of its own
         self.tlog = tlog
+        self._t_us_last = 0  # the simulated time the last exchange was stamped with
         self.signing = signing
         self.clock = clock
         self.t0 = clock()
@@ -141,6 +142,9 @@ class GcsBridge:
         packet = self.face.param_value_packet(name)
         for link in self.links:
             link.send(packet)
+        if self.tlog is not None:  # the GCS link's recording holds every packet it carried
+            t_us = self._t_us_last
+            self.tlog.write(t_us, packet)
 
     def apply_pending(self, node) -> None:
         """Apply queued PARAM_SETs to the node's core (called at the start of a frame); one that
@@ -201,6 +205,7 @@ class GcsBridge:
         # stamped with the simulated time of the last frame (the sensor link's clock)
         tlog = self.tlog
         t_us = node.last_time_usec or 0
+        self._t_us_last = t_us
         for link in self.links:
             while True:
                 msgs = link.recv_messages(0.0)
