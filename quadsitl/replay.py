@@ -441,7 +441,8 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
                      "logged (an autopilot logs it already calibrated)")
     if t.size > 1:
         rate = 1.0 / float(np.median(np.diff(t)))
-        notes.append(f"IMU rate {rate:.1f} Hz (the filters are tuned for 250 Hz)")
+        if abs(rate / 250.0 - 1.0) > 0.1:  # said only where it matters (a log at 250 Hz got it too)
+            notes.append(f"IMU rate {rate:.1f} Hz (the filters are tuned for 250 Hz)")
     if not np.any(keep):
         span = float(rel[-1]) if t.size else 0.0
         notes.append(f"nothing scored: the IMU spans {span:.1f} s" + (f", all of it inside --skip {skip:g} s" if span < skip

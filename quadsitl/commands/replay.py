@@ -121,7 +121,7 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
 
     def progress(i, n):
         if not quiet and n > 20000:
-            click.echo(f"\r  {i}/{n} ({100 * i / n:.0f}%) ", err=True, nl=False)
+            click.echo(f"\r  {i}/{n} log samples ({100 * i / n:.0f}%) ", err=True, nl=False)
 
     wall0 = time.monotonic()
     try:
