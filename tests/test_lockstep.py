@@ -450,3 +450,18 @@ def test_each_primary_flies_each_filter_and_keeps_every_flight(tmp_path):
         assert flight["primary"] == name and flight["tracking_rmse_m"] == m["tracking_rmse_m_by_primary"][name]
     # the controller flew on a different estimate each time: the two tracks differ
     assert m["tracking_rmse_m_by_primary"]["dcm"] != m["tracking_rmse_m_by_primary"]["madgwick"]
+
+
+def test_the_primary_a_ground_station_switched_to_is_found_in_the_answers():
+    # fly's summary named the configured primary even after AHRS_PRIMARY was set mid-flight; the
+    # answers say which filter's estimate the vehicle reported: component 1's equals its own
+    from quadsitl.commands.fly import primary_switches
+    from quadsitl.nodes.sim_node import AnswerLog
+
+    qa, qb = (1.0, 0.0, 0.0, 0.0), (0.9, 0.1, 0.0, 0.0)
+    log = AnswerLog()
+    log.attitude = {1: {0: qa, 1: qa, 2: qb, 3: qb}, 201: {0: qa, 1: qa, 2: qa, 3: qa},
+                    204: {0: qb, 1: qb, 2: qb, 3: qb}}
+    assert primary_switches(log, ("dcm", "ferrarese")) == [(0, "dcm"), (2, "ferrarese")]
+    log.attitude[1] = {0: qa, 1: qa}
+    assert primary_switches(log, ("dcm", "ferrarese")) == [(0, "dcm")]

@@ -97,11 +97,37 @@ def flight_metrics(sim, answers, attitude_names, wall_time_s: float) -> dict:
         p = np.array([geodetic_to_ned(*geo[k], sim.origin) for k in ks])
         r = np.sqrt(np.mean((p - a["p_n"][ks]) ** 2, axis=0))
         out["position_rmse_m"] = {"north": float(r[0]), "east": float(r[1]), "down": float(r[2])}
+    switches = primary_switches(answers, attitude_names)
+    if len(switches) > 1:  # a ground station changed AHRS_PRIMARY during the flight
+        out["primary_switches"] = [{"from_s": k * sim.dt, "primary": name} for k, name in switches]
     track = a["p_n"][k0:] - a["setpoint_p_n"][k0:]
     out["tracking_rmse_m"] = float(np.sqrt(np.mean(np.sum(track**2, axis=1)))) if len(track) else float("nan")
     out["sim_time_s"] = float(sim.t_s)
     out["wall_time_s"] = float(wall_time_s)
     out["realtime_factor"] = float(sim.t_s / wall_time_s) if wall_time_s > 0 else float("inf")
+    return out
+
+
+def primary_switches(answers, attitude_names) -> list:
+    """[(first frame, filter)] of the filter whose estimate the vehicle reported (component 1's
+    ATTITUDE_QUATERNION equals that filter's own, float32 on the wire), one entry per change."""
+    from quadsitl.estimation import ATTITUDE_FILTERS, PRIMARY_COMPONENT
+
+    reported = answers.attitude.get(PRIMARY_COMPONENT, {})
+    frames = sorted(reported)
+    if not frames:
+        return []
+    rep = np.array([reported[k] for k in frames], dtype=np.float32)
+    which = np.full(len(frames), -1)
+    nan4 = (np.nan,) * 4
+    for i, name in reversed(list(enumerate(attitude_names))):  # the first listed wins a tie
+        own = answers.attitude.get(ATTITUDE_FILTERS[name][2], {})
+        same = np.all(np.array([own.get(k, nan4) for k in frames], dtype=np.float32) == rep, axis=1)
+        which[same] = i
+    out = []
+    for k, i in zip(frames, which.tolist()):
+        if i >= 0 and (not out or out[-1][1] != attitude_names[i]):
+            out.append((k, attitude_names[i]))
     return out
 
 
@@ -264,7 +290,11 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
         if any(r.get("interrupted") for r in results):
             sys.exit(130)
         return
-    click.echo(format_table(main, f"{sc.name}: controller on {control_source}, primary {names[0]}, "
+    primary = names[0]
+    if main.get("primary_switches"):
+        primary = ", then ".join(f"{p['primary']} from {p['from_s']:.1f} s" for p in main["primary_switches"])
+        primary = primary.replace(" from 0.0 s", "", 1)
+    click.echo(format_table(main, f"{sc.name}: controller on {control_source}, primary {primary}, "
                                   f"position {position}" + (f", tlog {tlog_path}" if tlog_path else "")))
     if each_primary:
         click.echo("  tracking RMSE by primary filter (m): " + ", ".join(
