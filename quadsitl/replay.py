@@ -401,6 +401,8 @@ def _autopilot_dcm(stream: SensorStream, base: CoreConfig, t: np.ndarray, keep: 
            "attitude_mean_deg": mean, "compared_samples": int(np.sum(ok))}
     if main_dcm_e is not None:
         out["main_dcm_rmse_deg"] = _scores(main_dcm_e, ref_at, ok)[0]
+    if len(t2) == len(t):  # the figures' series (taken out of the result's dict by replay_stream)
+        out["_series"] = {"estimate_deg": np.degrees(e), "reference_deg": np.degrees(ref_at), "scored": ok}
     return out
 
 
@@ -423,6 +425,7 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         est_deg[name] = np.degrees(e)
         rmse[name], mean[name] = _scores(e, ref_at, keep)
     ap_dcm = _autopilot_dcm(stream, config, t, keep, trim, est_e.get("dcm")) if autopilot_dcm else None
+    ap_series = ap_dcm.pop("_series", None) if ap_dcm else None
     notes = []
     kinds = {e.kind for e in stream.events}
     if "mag" not in kinds:
@@ -468,7 +471,8 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         vehicle=stream.vehicle, notes=notes,
         board_trim_deg=None if trim is None else tuple(math.degrees(v) for v in trim), attitude_mean_deg=mean,
         autopilot_dcm=ap_dcm,
-        series={"t_s": rel, "reference_deg": np.degrees(ref_at), "estimate_deg": est_deg, "scored": keep},
+        series={"t_s": rel, "reference_deg": np.degrees(ref_at), "estimate_deg": est_deg, "scored": keep,
+                "autopilot_dcm": ap_series},
     )
 
 

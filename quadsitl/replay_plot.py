@@ -65,8 +65,9 @@ def _finish(plt, fig, axs, title: str, path: str) -> str:
 
 
 def plot_replay(res, out_dir) -> list:
-    """Write the two figures of ``res`` (a :class:`quadsitl.replay.ReplayResult` with ``series``)
-    into ``out_dir`` (created); returns their paths."""
+    """Write the figures of ``res`` (a :class:`quadsitl.replay.ReplayResult` with ``series``)
+    into ``out_dir`` (created): replay_attitude.png, replay_error.png and, on an ArduPilot log
+    holding its DCM's attitude, replay_autopilot_dcm.png; returns their paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -112,4 +113,22 @@ def plot_replay(res, out_dir) -> list:
         ax.legend(loc="upper right", fontsize=8, ncol=2)
     paths.append(_finish(plt, fig, axs, f"{title}: estimate minus {ref_name} (grey: not scored)",
                          os.path.join(out_dir, "replay_error.png")))
+
+    ap = s.get("autopilot_dcm")
+    if ap is not None and res.autopilot_dcm is not None:
+        # our DCM set up as the log's ArduPilot DCM, against that DCM's own logged attitude
+        ap_ref = res.autopilot_dcm["reference"]
+        fig, axs = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+        for j, ax in enumerate(axs):
+            _shade_unscored(ax, t, np.asarray(ap["scored"]))
+            ax.plot(ti, _broken(ti, np.asarray(ap["reference_deg"])[idx, j]), color="k", lw=1.6,
+                    label=f"ArduPilot's DCM ({ap_ref})")
+            rms = res.autopilot_dcm["attitude_rmse_deg"][axes_names[j]]
+            ax.plot(ti, _broken(ti, np.asarray(ap["estimate_deg"])[idx, j]), lw=0.8, color="tab:blue",
+                    label=f"our DCM as the autopilot's (RMS {rms:.2f})")
+            ax.set_ylabel(f"{axes_names[j]}, deg")
+            ax.grid(alpha=0.3)
+        axs[0].legend(loc="upper right", fontsize=8)
+        paths.append(_finish(plt, fig, axs, f"{title}: our DCM against ArduPilot's own (grey: not scored)",
+                             os.path.join(out_dir, "replay_autopilot_dcm.png")))
     return paths

@@ -142,6 +142,20 @@ def test_cli_out_writes_the_figures(hil_tlog, tmp_path):
         assert os.path.getsize(f) > 20000  # three panels of curves, not an empty canvas
 
 
+def test_an_ardupilot_log_also_gets_our_dcm_against_its_own(tmp_path):
+    # the comparison with ArduPilot's own DCM (AHR2 here) had a table and no figure
+    pytest.importorskip("matplotlib", reason="the figures need the plot extra (pip install 'quadsitl[plot]')")
+    out = tmp_path / "figs"
+    r = CliRunner().invoke(main, ["replay", _real("ardusub_small.BIN"), "--json", "--quiet", "--skip", "5",
+                                  "--attitude", "dcm", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["autopilot_dcm"]["reference"] == "AHR2" and "_series" not in d["autopilot_dcm"]
+    figs = [os.path.basename(f) for f in d["figures"]]
+    assert figs == ["replay_attitude.png", "replay_error.png", "replay_autopilot_dcm.png"]
+    assert os.path.getsize(out / "replay_autopilot_dcm.png") > 20000
+
+
 @pytest.mark.parametrize(
     "content",
     [b"\x89PNG\r\n\x1a\n" + bytes(200), np.random.default_rng(5).bytes(5000), b""],
