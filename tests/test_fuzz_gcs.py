@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -122,36 +120,3 @@ def test_a_message_the_face_cannot_handle_does_not_stop_the_estimator(capsys):
     err = capsys.readouterr().err
     assert err.count("could not be handled") == 1 and "ZeroDivisionError" in err
 
-
-def test_a_compass_dec_set_from_the_ground_station_turns_no_heading_at_once():
-    # PARAM_SET COMPASS_DEC goes through EstimatorCore.set_declination: the reported attitude
-    # does not jump by the change (it did before session 10); the compass then turns it
-    from quadsitl.estimation import CoreConfig, EstimatorCore
-    from quadsitl.frames import quat_to_euler
-    from quadsitl.nodes.estimate_node import EstimateNode
-    from quadsitl.nodes.gcs_bridge import GcsBridge
-    from quadsitl.nodes.sim_node import SimNode
-    from sitl.scenario import load_scenario
-    from sitl.simulation import Simulation
-
-    core = EstimatorCore(CoreConfig(attitude=("dcm",), declination_deg=2.5))
-    bridge = GcsBridge([])
-    node = EstimateNode(core, None, face=bridge)
-    sim = Simulation(load_scenario("hover").replace(duration_s=3.0))
-    sn = SimNode(sim)
-
-    def step():
-        node.answer(sn._encode_frame(sim.sense())[0])
-        bridge.after_frame(node)
-        sim.advance(None)
-        return math.degrees(quat_to_euler(np.asarray(node.last_output.q_nb))[2])
-
-    for _ in range(250):
-        before = step()
-    # radians, as ArduPilot's COMPASS_DEC
-    assert bridge.face.params.set("COMPASS_DEC", math.radians(12.5)) == "accepted"
-    after = step()  # the set is applied at the start of this frame
-    assert core.declination_source == "parameter" and math.degrees(core.declination_rad) == pytest.approx(12.5)
-    # one 4 ms frame of DCM's heading correction at most (kp_yaw 0.2 /s of a 10 deg error: 0.008
-    # deg) and the vehicle's own yaw rate on the hover: far below the 10 deg jump of before
-    assert abs(after - before) < 0.5

@@ -123,3 +123,23 @@ def test_zero_compass_offsets_go_out_as_plus_zero():
     for axis in "XYZ":
         v = bridge.face.params[f"COMPASS_OFS_{axis}"]
         assert v == 0.0 and math.copysign(1.0, v) == 1.0
+
+
+def test_a_compass_dec_set_from_the_ground_station_turns_no_heading_at_once():
+    # PARAM_SET COMPASS_DEC goes through EstimatorCore.set_declination: the reported attitude
+    # does not jump by the change (it did before session 10); the compass then turns it
+    from quadsitl.frames import quat_to_euler
+
+    core, node, bridge, link, step = _flying(attitude=("dcm",), frames=250)
+
+    def heading_deg():
+        return math.degrees(quat_to_euler(node.last_output.q_nb)[2])
+
+    before = heading_deg()
+    assert bridge.face.params.set("COMPASS_DEC", math.radians(12.5)) == SetResult.ACCEPTED
+    step()  # the set is applied at the start of this frame
+    after = heading_deg()
+    assert core.declination_source == "parameter" and math.degrees(core.declination_rad) == pytest.approx(12.5)
+    # one 4 ms frame of DCM's heading correction at most (kp_yaw 0.2 /s of a 10 deg error: 0.008
+    # deg) and the vehicle's own yaw rate on the hover: far below the 10 deg jump of before
+    assert abs(after - before) < 0.5
