@@ -143,3 +143,33 @@ def test_a_compass_dec_set_from_the_ground_station_turns_no_heading_at_once():
     # one 4 ms frame of DCM's heading correction at most (kp_yaw 0.2 /s of a 10 deg error: 0.008
     # deg) and the vehicle's own yaw rate on the hover: far below the 10 deg jump of before
     assert abs(after - before) < 0.5
+
+
+def test_madgwick_s_gain_is_listed_as_it_is_set():
+    # under --tuning flight Madgwick's beta is set directly (0.01), and MADG_GYRO_ERR was listed:
+    # a gain not in force, whose set changed nothing (the session-11 README review)
+    from quadsitl.estimation import FLIGHT_PARAMS
+
+    core = EstimatorCore(CoreConfig(attitude=("madgwick",), declination_deg=2.5, params=dict(FLIGHT_PARAMS)))
+    assert core.filters["madgwick"].params.beta is not None
+    link = _Link()
+    bridge = GcsBridge([link])
+    node = EstimateNode(core, None, face=bridge)
+    sim = Simulation(load_scenario("hover").replace(duration_s=3.0))
+    sn = SimNode(sim)
+
+    def step():
+        node.answer(sn._encode_frame(sim.sense())[0])
+        bridge.after_frame(node)
+        sim.advance(None)
+
+    step()
+    table = bridge.face.params
+    assert "MADG_BETA" in table and "MADG_GYRO_ERR" not in table
+    assert table["MADG_BETA"] == pytest.approx(core.filters["madgwick"].params.beta_eff)
+    assert table.set("MADG_BETA", 0.02) == SetResult.ACCEPTED
+    step()
+    assert core.filters["madgwick"].params.beta_eff == pytest.approx(0.02, rel=1e-6)
+    # with the filter's own defaults beta follows the gyro error: that one is listed
+    _, _, plain, _, _ = _flying(attitude=("madgwick",))
+    assert "MADG_GYRO_ERR" in plain.face.params and "MADG_BETA" not in plain.face.params

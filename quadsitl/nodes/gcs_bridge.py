@@ -28,6 +28,7 @@ GAINS = {
     "AHRS_YAW_P": ("dcm", "kp_yaw", 0.0, 10.0, "DCM heading P gain, 1/s"),
     "AHRS_YAW_I": ("dcm", "ki_yaw", 0.0, 1.0, "DCM heading I gain, 1/s^2"),
     "MADG_GYRO_ERR": ("madgwick", "gyro_error_rad_s", 1e-6, 10.0, "Madgwick gyro error (beta = sqrt(3/4) x), rad/s"),
+    "MADG_BETA": ("madgwick", "beta", 0.0, 100.0, "Madgwick gain beta, rad/s (set directly)"),
     "MADG_ZETA": ("madgwick", "zeta", 0.0, 1.0, "Madgwick gyro bias drift gain, rad/s^2"),
     "SUH_RG": ("suh", "gyro_noise_var", 1e-14, 1.0, "Suh gyro noise variance, (rad/s)^2"),
     "SUH_RA": ("suh", "accel_noise_var", 1e-10, 100.0, "Suh accel noise variance, (m/s^2)^2"),
@@ -64,6 +65,8 @@ def retuned(old, params):
     return fresh_new
 
 
+_MADGWICK_GAIN = ("MADG_GYRO_ERR", "MADG_BETA")  # one of the two is listed (docs/gcs.md)
+
 T_PER_MGAUSS = 1e-7
 COMPASS_OFS_MAX_MG = 999.0  # |offset| < 1e-4 T, what CoreConfig.mag_offsets_t accepts
 
@@ -86,7 +89,10 @@ def param_specs(node) -> list:
                                "(set: the calibration restarts from it; docs/compass_cal.md)"))
     for gcs_name, (filt, fld, lo, hi, desc) in GAINS.items():
         if filt in names:
-            value = getattr(core.filters[filt].params, fld)
+            params = core.filters[filt].params
+            if gcs_name in _MADGWICK_GAIN and (params.beta is None) != (gcs_name == "MADG_GYRO_ERR"):
+                continue  # only the Madgwick gain in force: beta set directly, or from the gyro error
+            value = getattr(params, fld)
             specs.append(ParamSpec(gcs_name, float(value), M.MAV_PARAM_TYPE_REAL32, lo, hi, desc))
     return specs
 
