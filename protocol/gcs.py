@@ -757,36 +757,38 @@ class VehicleFace:
     def _mission_ack(self, msg, result: int, mission_type: int) -> bytes:
         return self._out(M.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result, mission_type))
 
-    def _on_mission_request_list(self, msg, now_s):
+    def _mission_refusal(self, msg, types) -> list | None:
+        """The answer every mission message shares before its own: silence for another
+        system's, MISSION_ACK UNSUPPORTED for a mission type outside ``types``; None to go on."""
         if not self._for_us(msg.target_system, msg.target_component):
             self.stats.not_for_us += 1
             return []
         self.stats.mission_requests += 1
-        if msg.mission_type not in MISSION_TYPES:
-            # MAV_MISSION_TYPE_ALL is for MISSION_CLEAR_ALL only (common.xml)
+        if msg.mission_type not in types:
             return [self._mission_ack(msg, M.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        return None
+
+    def _on_mission_request_list(self, msg, now_s):
+        # MAV_MISSION_TYPE_ALL is for MISSION_CLEAR_ALL only (common.xml)
+        refused = self._mission_refusal(msg, MISSION_TYPES)
+        if refused is not None:
+            return refused
         # no missions, fences or rally points: an empty list ends the GCS's download at once
         return [self._out(M.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))]
 
     def _on_mission_count(self, msg, now_s):
         """An upload: this vehicle stores no items, so an empty one is accepted at once (it is
         what we hold) and any other is refused with NO_SPACE before its first item."""
-        if not self._for_us(msg.target_system, msg.target_component):
-            self.stats.not_for_us += 1
-            return []
-        self.stats.mission_requests += 1
-        if msg.mission_type not in MISSION_TYPES:
-            return [self._mission_ack(msg, M.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        refused = self._mission_refusal(msg, MISSION_TYPES)
+        if refused is not None:
+            return refused
         result = M.MAV_MISSION_ACCEPTED if msg.count == 0 else M.MAV_MISSION_NO_SPACE
         return [self._mission_ack(msg, result, msg.mission_type)]
 
     def _on_mission_clear_all(self, msg, now_s):
-        if not self._for_us(msg.target_system, msg.target_component):
-            self.stats.not_for_us += 1
-            return []
-        self.stats.mission_requests += 1
-        if msg.mission_type not in MISSION_TYPES + (M.MAV_MISSION_TYPE_ALL,):
-            return [self._mission_ack(msg, M.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        refused = self._mission_refusal(msg, MISSION_TYPES + (M.MAV_MISSION_TYPE_ALL,))
+        if refused is not None:
+            return refused
         return [self._mission_ack(msg, M.MAV_MISSION_ACCEPTED, msg.mission_type)]  # nothing to clear
 
     # ------------------------------------------------------------------ outgoing

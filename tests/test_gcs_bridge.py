@@ -35,8 +35,8 @@ class _Link:
         return msgs
 
 
-def _flying(attitude=("dcm", "madgwick"), frames=5, tlog=None):
-    core = EstimatorCore(CoreConfig(attitude=attitude, declination_deg=2.5))
+def _flying(attitude=("dcm", "madgwick"), frames=5, tlog=None, params=None):
+    core = EstimatorCore(CoreConfig(attitude=attitude, declination_deg=2.5, params=params or {}))
     link = _Link()
     bridge = GcsBridge([link], tlog=tlog)
     node = EstimateNode(core, None, face=bridge)
@@ -150,20 +150,8 @@ def test_madgwick_s_gain_is_listed_as_it_is_set():
     # a gain not in force, whose set changed nothing (the session-11 README review)
     from quadsitl.estimation import FLIGHT_PARAMS
 
-    core = EstimatorCore(CoreConfig(attitude=("madgwick",), declination_deg=2.5, params=dict(FLIGHT_PARAMS)))
+    core, node, bridge, link, step = _flying(attitude=("madgwick",), frames=1, params=dict(FLIGHT_PARAMS))
     assert core.filters["madgwick"].params.beta is not None
-    link = _Link()
-    bridge = GcsBridge([link])
-    node = EstimateNode(core, None, face=bridge)
-    sim = Simulation(load_scenario("hover").replace(duration_s=3.0))
-    sn = SimNode(sim)
-
-    def step():
-        node.answer(sn._encode_frame(sim.sense())[0])
-        bridge.after_frame(node)
-        sim.advance(None)
-
-    step()
     table = bridge.face.params
     assert "MADG_BETA" in table and "MADG_GYRO_ERR" not in table
     assert table["MADG_BETA"] == pytest.approx(core.filters["madgwick"].params.beta_eff)
