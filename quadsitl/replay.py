@@ -27,8 +27,10 @@ from quadsitl.frames import geodetic_to_ned, ned_to_geodetic, quat_conj, quat_fr
 AXES = ("roll", "pitch", "yaw")
 NED_AXES = ("north", "east", "down")
 DEFAULT_SKIP_REAL_S = 30.0
-"""Alignment time skipped on real logs: the filters start level with zero bias and north-up and
-converge on the accelerometer/magnetometer in ~10-20 s at their default gains (docs/replay.md)."""
+"""Alignment time skipped on real logs: the filters start from their first samples with zero bias and
+converge on the accelerometer/magnetometer in ~10-20 s at their default gains (docs/replay.md).
+A real log shorter than four times this is scored from a quarter of its span instead
+(:func:`default_real_skip`)."""
 MAX_REFERENCE_GAP_S = 1.0
 """A reference attitude is interpolated to an IMU time only between two samples at most this far apart."""
 
@@ -494,6 +496,14 @@ def _check_window(span_s: float, skip_s: float, until_s: float | None, default_s
                              + ("; give a smaller --skip" if default_skip else ""))
 
 
+def default_real_skip(span_s: float) -> float:
+    """The default ``--skip`` of a real log spanning ``span_s`` s of IMU samples:
+    :data:`DEFAULT_SKIP_REAL_S`, or a quarter of the span when that is shorter, so that a short
+    log (ardusub_small.BIN: 23.7 s) keeps three quarters of its samples to score instead of
+    being refused; its first quarter still goes to the filters' alignment."""
+    return min(DEFAULT_SKIP_REAL_S, math.floor(max(0.0, span_s) / 4.0 * 10.0) / 10.0)  # to 0.1 s down
+
+
 def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = None, fmt: str = "auto",
            igrf_from_log: bool = True, progress=None, until_s: float | None = None,
            autopilot_dcm: bool = True) -> ReplayResult:
@@ -532,8 +542,17 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
             res.notes.insert(0, note)
         return res
     imu_t = [e.t_s for e in rec.of_kind("imu")]
+    short_note = None
     if imu_t:
-        _check_window(imu_t[-1] - imu_t[0], DEFAULT_SKIP_REAL_S if skip_s is None else float(skip_s), until_s,
+        span = imu_t[-1] - imu_t[0]
+        if skip_s is None and default_real_skip(span) < DEFAULT_SKIP_REAL_S:
+            skip_s = default_real_skip(span)
+            short_note = (f"the log spans {span:.1f} s: scored from {skip_s:.1f} s, a quarter of it (the default "
+                          f"--skip for real logs is {DEFAULT_SKIP_REAL_S:g} s, for the filters' alignment)")
+            if until_s is not None and until_s < skip_s:
+                skip_s, short_note = 0.0, (f"--until {until_s:g} s ends before a quarter of the log's "
+                                           f"{span:.1f} s: scored from its first sample")
+        _check_window(span, DEFAULT_SKIP_REAL_S if skip_s is None else float(skip_s), until_s,
                       skip_s is None)
     if igrf_from_log and rec.utc_date is not None and cfg.igrf_date == THESIS_EPOCH:
         cfg = dataclasses.replace(cfg, igrf_date=rec.utc_date)
@@ -543,6 +562,8 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
     if own is not None:
         cfg = dataclasses.replace(cfg, fallback_declination_deg=own[0])
     res = replay_stream(rec, cfg, skip_s, progress, until_s, autopilot_dcm)
+    if short_note:
+        res.notes.insert(0, short_note)
     if own is not None and res.declination_source == "fallback":
         res.declination_source = own[1]
         res.notes.append(f"no 3D GPS fix: the declination is the log's own {own[1]}, {own[0]:.2f} deg (the "

@@ -60,7 +60,7 @@ def _circling(yaw_deg, seconds, dt=0.004, a=4.0, period=10.0):
     # the interval)
     from scipy.spatial.transform import Rotation
 
-    from tests.helpers_attitude import synth_imu
+    from helpers_attitude import synth_imu
 
     w = 2.0 * math.pi / period
     n = int(round(seconds / dt))

@@ -129,7 +129,7 @@ def test_missing_file():
 
 
 def test_own_tlog_is_hil(tmp_path):
-    from tests.test_replay import write_hil_tlog
+    from test_replay import write_hil_tlog
 
     p = tmp_path / "f.tlog"
     n = write_hil_tlog(p, duration_s=0.5)

@@ -234,14 +234,26 @@ def test_ardupilot_board_trim_is_applied_with_its_sign():
         assert with_trim.attitude_rmse_deg[name]["roll"] < without.attitude_rmse_deg[name]["roll"]
 
 
-def test_a_log_shorter_than_the_skip_is_refused_and_says_so():
-    # 21 s of telemetry-rate IMU against the default 30 s skip: nothing to score; refused before
-    # the filters run (a table of NaN, exit 0, was what a user got), saying why and what to do
-    from quadsitl.replay import NothingToScore
+def test_a_log_shorter_than_four_default_skips_is_scored_from_a_quarter_of_it():
+    # 21.3 s of telemetry-rate IMU (fs-batt): the default 30 s skip would leave nothing (until
+    # session 12 it was refused, exit 2, asking for a --skip); a real log shorter than 120 s is
+    # scored from a quarter of its span, rounded down to 0.1 s, and says so in a note
+    from quadsitl.replay import DEFAULT_SKIP_REAL_S, NothingToScore, default_real_skip
 
-    with pytest.raises(NothingToScore, match=r"spans 2\d\.\d s .*default --skip 30 s.*give --skip below"):
-        replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)))
-    assert replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)), skip_s=5.0).compared_samples > 0
+    res = replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)))
+    span = res.duration_s
+    assert 20.0 < span < 4 * DEFAULT_SKIP_REAL_S
+    assert res.skip_s == pytest.approx(math.floor(span / 4 * 10) / 10, abs=1e-12) and res.compared_samples > 0
+    assert "scored from 5.3 s, a quarter of it" in res.notes[0], res.notes
+    # the rule itself: 30 s from 120 s of span up; never negative
+    assert default_real_skip(120.0) == DEFAULT_SKIP_REAL_S == default_real_skip(1e5)
+    assert default_real_skip(119.9) == pytest.approx(29.9) and default_real_skip(0.0) == 0.0
+    # an explicit --skip past the span is still refused, and an --until inside the first quarter
+    # scores from the first sample (said in a note) instead of refusing
+    with pytest.raises(NothingToScore, match=r"spans 2\d\.\d s .*--skip 25 s.*give --skip below"):
+        replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)), skip_s=25.0)
+    early = replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)), until_s=4.0)
+    assert early.skip_s == 0.0 and "--until 4 s ends before a quarter" in early.notes[0]
 
 
 def test_board_trim_on_both_axes_ardusub():

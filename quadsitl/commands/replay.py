@@ -27,7 +27,9 @@ def _fmt(x: float) -> str:
 @click.option("--position", type=click.Choice(["kalman", "ardupilot"]), default="kalman", show_default=True,
               help="Position filter.")
 @click.option("--skip", "skip_s", type=Finite(min=0.0), default=None,
-              help="Seconds at the start left out of the scores (alignment).  [default: 0 for our tlogs, 30 for real logs]")
+              help="Seconds at the start left out of the scores (alignment).  [default: our tlogs from the plan's "
+                   "mission start the simulator recorded (0 without it); real logs 30, or a quarter of the span of a "
+                   "log shorter than 120 s]")
 @click.option("--until", "until_s", type=Finite(min=0.0, min_open=True), default=None,
               help="Score only up to this many seconds after the first sample (after --skip).  [default: to the end]")
 @click.option("--format", "fmt", type=click.Choice(["auto", "tlog", "dataflash", "ulog"]), default="auto",
@@ -60,7 +62,8 @@ def _fmt(x: float) -> str:
                    "0.7); with the default its fits are refused and the field is used as logged.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
               help="Write replay_attitude.png (the filters and the reference over time) and replay_error.png "
-                   "(each filter minus the reference) into this directory (needs matplotlib: "
+                   "(each filter minus the reference) into this directory, and on an ArduPilot log "
+                   "replay_autopilot_dcm.png (our DCM set up as the autopilot's against its own) (needs matplotlib: "
                    "pip install 'quadsitl[plot]').  [default: no figures]")
 @click.option("--autopilot-dcm/--no-autopilot-dcm", default=True, show_default=True,
               help="ArduPilot logs holding its DCM's attitude (ATT when the EKF was off, else AHR2 / AHRS2): "
