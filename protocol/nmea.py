@@ -576,33 +576,103 @@ class PairerConfig:
                 f"vdop_over_hdop: expected a finite value > 0, got {self.vdop_over_hdop!r}")
 
 
+EPOCH_TYPES = {"RMC": 1, "GLL": 5, "GNS": 1}
+"""Sentences (any talker) that carry the UTC of the position fix they report, and the field
+that holds it: they tell the pairer which second a VTG that comes before its GGA belongs to.
+ZDA, GST and GBS carry a time too, but not necessarily the fix's (ZDA is often the next
+pulse's), so they do not count."""
+
+
+def fix_time_of(item: ParseResult) -> float | None:
+    """The UTC seconds of day of the fix that a well-formed sentence the parser does not use
+    (an :class:`UnknownSentence`: checksum right) reports, when it is an RMC, GLL or GNS with a
+    readable time; None otherwise."""
+    if not isinstance(item, UnknownSentence) or len(item.raw) < 9:
+        return None
+    fields = item.raw[1:-3].decode("ascii", "replace").split(",")
+    index = EPOCH_TYPES.get(fields[0][2:]) if len(fields[0]) == 5 and not fields[0].startswith("P") else None
+    if index is None or len(fields) <= index:
+        return None
+    try:
+        return _time(fields[index], item.raw)
+    except NmeaError:
+        return None
+
+
+EPOCH_MATCH_S = 0.005
+"""Two UTC times name the same fix when they agree to half the NMEA time field's 0.01 s."""
+
+
 class GgaVtgPairer:
-    """The appendix's ``decode() == 1``: a valid VTG that follows a GGA closes the pair and
-    yields a GpsFix.  ``push(item, t_s)`` takes every item :meth:`NmeaParser.feed` returns;
-    an error between GGA and VTG discards the pending GGA (the VTG that follows might belong to
-    another second).  ``counters`` counts ``fixes``, ``unpaired_gga``, ``unpaired_vtg``."""
+    """GGA + VTG of the same second -> GpsFix.
+
+    The appendix's ``decode() == 1``: a valid VTG that follows a GGA closes the pair (the Lassen
+    SQ's order, and the only order a stream of GGA and VTG alone can be read in). Beyond the
+    appendix, for receivers that send more (the gpsd captures): a well-formed sentence the
+    parser does not use (GSA, GSV, ...) leaves a pending GGA pending, and receivers that send VTG
+    before GGA (u-blox: RMC, VTG, GGA) are paired when a fix sentence (RMC, GLL, GNS:
+    :data:`EPOCH_TYPES`) before the VTG names the GGA's second. The fix time of every GGA, RMC,
+    GLL and GNS marks the second under way: a GGA or VTG of an earlier second still waiting is
+    dropped then, so a VTG is never paired with the GGA of another second. An error (checksum,
+    truncation, a bad field) discards whatever is waiting and forgets the second under way (the
+    damaged sentence may have begun the next one). ``push(item, t_s)`` takes every item :meth:`NmeaParser.feed` returns; ``counters``
+    counts ``fixes``, ``unpaired_gga``, ``unpaired_vtg``."""
 
     def __init__(self, config: PairerConfig = PairerConfig()):
         self.config = config
         self.counters: Counter[str] = Counter()
         self._gga: GgaSentence | None = None
+        self._vtg: VtgSentence | None = None
+        self._vtg_epoch: float | None = None  # the second the waiting VTG was seen in
+        self._epoch: float | None = None  # UTC of the fix under way (the latest fix time seen)
+
+    @staticmethod
+    def _same(a: float | None, b: float | None) -> bool:
+        return a is not None and b is not None and abs(a - b) <= EPOCH_MATCH_S
+
+    def _drop(self, gga: bool = True, vtg: bool = True) -> None:
+        if gga and self._gga is not None:
+            self.counters["unpaired_gga"] += 1
+            self._gga = None
+        if vtg and self._vtg is not None:
+            self.counters["unpaired_vtg"] += 1
+            self._vtg = None
+
+    def _second(self, utc: float) -> None:
+        """A fix time seen: a new second drops what waits from an earlier one."""
+        if not self._same(utc, self._epoch):
+            if self._gga is not None and not self._same(self._gga.utc_s, utc):
+                self._drop(vtg=False)
+            if self._vtg is not None and not self._same(self._vtg_epoch, utc):
+                self._drop(gga=False)
+            self._epoch = utc
+
+    def _fix(self, gga: GgaSentence, vtg: VtgSentence, t_s: float | None) -> GpsFix:
+        self._gga = self._vtg = None
+        self.counters["fixes"] += 1
+        return pair_to_fix(gga, vtg, t_s, self.config)
 
     def push(self, item: ParseResult, t_s: float | None = None) -> GpsFix | None:
         if isinstance(item, GgaSentence):
-            if self._gga is not None:
-                self.counters["unpaired_gga"] += 1
+            if item.utc_s is not None:
+                self._second(item.utc_s)
+            self._drop(vtg=False)  # a second GGA replaces the first
+            if self._vtg is not None and self._same(self._vtg_epoch, item.utc_s):
+                return self._fix(item, self._vtg, t_s)  # VTG first, its second named by an RMC/GLL/GNS
             self._gga = item
             return None
         if isinstance(item, VtgSentence):
-            if self._gga is None:
-                self.counters["unpaired_vtg"] += 1
-                return None
-            gga, self._gga = self._gga, None
-            self.counters["fixes"] += 1
-            return pair_to_fix(gga, item, t_s, self.config)
-        if self._gga is not None:
-            self.counters["unpaired_gga"] += 1
-        self._gga = None
+            if self._gga is not None:
+                return self._fix(self._gga, item, t_s)
+            self._drop(gga=False)
+            self._vtg, self._vtg_epoch = item, self._epoch
+            return None
+        utc = fix_time_of(item)
+        if utc is not None:
+            self._second(utc)
+        elif not isinstance(item, UnknownSentence):
+            self._drop()
+            self._epoch = None  # a damaged sentence may have been the next second's RMC
         return None
 
 

@@ -255,7 +255,8 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
         from quadsitl.nodes.nmea_in import NmeaGpsInput
 
         try:
-            gps_in = NmeaGpsInput(gps_serial, baud)
+            gps_in = NmeaGpsInput(gps_serial, baud,
+                                  warn=lambda text: click.echo(f"quadsitl estimate: {text}", err=True))
         except (SerialLinkError, ValueError) as exc:
             click.echo(f"quadsitl estimate: --gps-serial: {exc}", err=True)
             sys.exit(2)
@@ -286,6 +287,12 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
            f"{stats.duplicates} frame(s) sent again and answered from the cache")
     if gps_in is not None:
         msg += f", {gps_in.fixes} NMEA fixes, NMEA errors {dict(gps_in.errors) or 'none'}"
+        if gps_in.ignored:
+            msg += ", sentences not used " + ", ".join(f"{k} {v}" for k, v in gps_in.ignored.most_common())
+        if gps_in.fixes == 0:
+            msg += f" ({gps_in.seen()})"
+        if gps_in.lost is not None:
+            msg += f", GPS line lost at {gps_in.lost_at_s:.3f} s ({gps_in.lost})"
     if face is not None:
         msg += f", {face.applied} parameter changes applied, {face.refused} refused"
         if face.face is not None:

@@ -4,38 +4,91 @@ GGA + VTG carry position, altitude, course and ground speed, but no vertical spe
 NED velocity as such: the pairer builds ``v_n = [s cos(course), s sin(course), NaN]``; the
 position filter then fuses the horizontal velocity and leaves the vertical channel to the GPS
 altitude and the barometer (docs/nmea_serial.md, "What the estimator loses").
+
+A receiver that sends more than GGA and VTG (GSA, GSV, RMC...) is read too: those sentences
+are counted in ``ignored`` by type, not as errors (docs/nmea_serial.md, "Receivers that send
+more"). A line that goes away (a pty's writer closed, a USB receiver unplugged) ends the GPS,
+not the estimator: ``lost`` says why, and the filters go on without fixes.
 """
 
 from __future__ import annotations
 
+import sys
+import time
 from collections import Counter
 
-from protocol.nmea import GgaVtgPairer, NmeaError, NmeaParser
-from protocol.serial_link import NmeaReader
+from protocol.nmea import GgaVtgPairer, NmeaError, NmeaParser, UnknownSentence
+from protocol.serial_link import NmeaReader, SerialLinkError
+
+NO_FIX_HINT_S = 5.0
+"""Wall-clock seconds of NMEA bytes without a single GGA + VTG pair after which the input says
+so once (a receiver sends a pair every second): what it saw instead, and what it needs."""
+
+
+def _stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 class NmeaGpsInput:
-    def __init__(self, path: str, baud: int = 4800, reader=None):
+    def __init__(self, path: str, baud: int = 4800, reader=None, warn=_stderr, clock=time.monotonic):
+        self.path = path
         self.reader = reader if reader is not None else NmeaReader(path, baud)
         self.parser = NmeaParser()
         self.pairer = GgaVtgPairer()
         self.errors: Counter[str] = Counter()
+        self.ignored: Counter[str] = Counter()  # well-formed sentences the pairer does not use, by type
         self.fixes = 0
+        self.lost: str | None = None  # why the line went away; None while it works
+        self.lost_at_s: float | None = None  # the frame time it went away at
+        self._warn = warn
+        self._clock = clock
+        self._first_bytes_at: float | None = None
+        self._hinted = False
 
     def poll(self, t_s: float):
         """The newest fix completed by the bytes that arrived since the last call (stamped
-        with the frame time ``t_s``), or None."""
-        data = self.reader.read_available()
+        with the frame time ``t_s``), or None (always None once the line is lost)."""
+        if self.lost is not None:
+            return None
+        try:
+            data = self.reader.read_available()
+        except SerialLinkError as exc:
+            self.lost, self.lost_at_s = str(exc), t_s
+            self._warn(f"GPS serial line lost at {t_s:.3f} s: {exc}; the estimator goes on without GPS")
+            return None
         fix = None
         if data:
+            if self._first_bytes_at is None:
+                self._first_bytes_at = self._clock()
             for item in self.parser.feed(data):
-                if isinstance(item, NmeaError):
+                if isinstance(item, UnknownSentence):
+                    address = item.raw[1:].split(b",")[0].split(b"*")[0].decode("ascii", "replace")
+                    self.ignored[address] += 1
+                elif isinstance(item, NmeaError):
                     self.errors[type(item).__name__] += 1
                 got = self.pairer.push(item, t_s)
                 if got is not None:
                     fix = got
                     self.fixes += 1
+        if not self._hinted and self.fixes == 0 and self._first_bytes_at is not None \
+                and self._clock() - self._first_bytes_at >= NO_FIX_HINT_S:
+            self._hinted = True
+            self._warn(f"GPS serial: {NO_FIX_HINT_S:g} s of NMEA on {self.path} and no fix yet: " + self.seen())
         return fix
+
+    def seen(self) -> str:
+        """What the line has carried, for a person: GGA and VTG counts, the errors and the
+        sentence types not used."""
+        c = self.parser.counters
+        text = f"GGA {c['GgaSentence']}, VTG {c['VtgSentence']}"
+        if self.errors:
+            text += f", errors {dict(self.errors)}"
+        if self.ignored:
+            text += ", not used " + ", ".join(f"{k} {v}" for k, v in self.ignored.most_common())
+        if self.fixes == 0:
+            text += ("; a fix needs a GGA and a VTG of the same second (a VTG before its GGA only when an "
+                     "RMC, GLL or GNS of that second comes before it)")
+        return text
 
     def close(self) -> None:
         self.reader.close()
