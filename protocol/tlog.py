@@ -34,6 +34,7 @@ PLAUSIBLE_FORWARD_US = 3_600_000_000
 
 _MAGIC = re.compile(rb"[\xfd\xfe]")
 _DATAFLASH_HEAD = b"\xa3\x95"
+_NMEA_SENTENCE = re.compile(rb"(?:^|\n)\$(?:GP|GN|GL|GA|GB|BD)[A-Z]{3},[^\r\n]*\*[0-9A-F]{2}\r?\n")
 
 
 class TlogError(Exception):
@@ -232,6 +233,9 @@ class TlogReader:
         if first is None:
             head = bytes(self._data[:2])
             hint = " (it looks like an ArduPilot DataFlash .bin log)" if head == _DATAFLASH_HEAD else ""
+            if not hint and _NMEA_SENTENCE.search(bytes(self._data[:SNIFF_BYTES])):
+                hint = (" (it looks like NMEA text from a GPS receiver: replay reads MAVLink tlogs, DataFlash "
+                        "and ULog; NMEA goes to a serial line, `quadsitl estimate --gps-serial`)")
             raise NotATlogError(
                 f"{self.path}: no valid MAVLink tlog record in the first "
                 f"{min(self.size, SNIFF_BYTES)} bytes{hint}"

@@ -21,6 +21,7 @@ from protocol.logsource import HilRecording, LogFormatError, SensorStream, autop
 from protocol.logsource import log_declination
 from quadsitl.ulog import open_recording
 from quadsitl.estimation import ATTITUDE_FILTERS, POSITION_FILTERS, PRIMARY_COMPONENT, THESIS_EPOCH
+from estimators.base import MAX_DT_S
 from quadsitl.estimation import CoreConfig, EstimatorCore, _yaw_rotate
 from quadsitl.frames import geodetic_to_ned, ned_to_geodetic, quat_conj, quat_from_euler, quat_mul, quat_to_euler, wrap_pi
 
@@ -32,6 +33,12 @@ converge on the accelerometer/magnetometer in ~10-20 s at their default gains (d
 A real log shorter than four times this is scored from a quarter of its span instead
 (:func:`default_real_skip`)."""
 MAX_REFERENCE_GAP_S = 1.0
+RESTARTS_DOMINATE = 0.01
+LOST_TILT_DEG = 30.0
+"""A filter whose roll or pitch RMS difference from the reference exceeds this has lost the
+attitude (a working filter is within a few degrees on these logs, docs/replay.md): said."""
+"""A replay whose filters restarted (an IMU interval beyond MAX_DT_S) more often than this
+share of its samples says that its scores measure the restarts (telemetry tlogs at 2-4 Hz)."""
 """A reference attitude is interpolated to an IMU time only between two samples at most this far apart."""
 
 
@@ -444,6 +451,37 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         notes.append(f"the in-flight compass calibration never started (fits refused: {why}; the residual rule "
                      f"assumes {config.mag_noise_std_t * 1e6:g} uT of noise): the filters used the log's field as "
                      "logged (an autopilot logs it already calibrated)")
+    lost = [n for n in names if max(rmse[n]["roll"], rmse[n]["pitch"]) > LOST_TILT_DEG]
+    if lost:
+        notes.append(f"{', '.join(lost)}: roll or pitch more than {LOST_TILT_DEG:g} deg RMS from the reference: lost "
+                     "the attitude rather than tracked it (replay --out draws where)")
+    if stream.params.get("AHRS_EKF_TYPE") == 10.0:
+        notes.append("AHRS_EKF_TYPE 10: a log of ArduPilot's SITL, whose reported attitude is the simulator's own "
+                     "state echoed back (the truth, not an estimate)")
+    if "Plane" in stream.vehicle:
+        notes.append("ArduPlane: its DCM also steers the heading by the GPS ground course, which ours does not "
+                     "model; planes are out of scope (docs/replay.md)")
+    restarts = core.counters.get("gaps_reset", 0)
+    if restarts:
+        again = " (and our DCM set up as the autopilot's took the autopilot's heading again)" if ap_dcm else ""
+        if restarts > RESTARTS_DOMINATE * t.size:
+            notes.append(f"the IMU's interval exceeded {MAX_DT_S:g} s {restarts} times in {t.size} samples: each time "
+                         f"the filters started again from the samples that follow{again}, so the scores measure "
+                         "restarts more than tracking")
+        else:
+            notes.append(f"the IMU log has {restarts} gap(s) over {MAX_DT_S:g} s: the filters started again after "
+                         f"each{again}")
+    flipped = keep & (np.abs(ref_at[:, 0]) > math.pi / 2) if t.size else keep
+    if np.any(flipped):
+        t_first, t_last = float(rel[flipped][0]), float(rel[flipped][-1])
+        text = (f"the autopilot's roll is beyond 90 deg for {int(np.sum(flipped))} of the scored samples, "
+                f"{t_first:.1f}-{t_last:.1f} s into the log (upside down: a flip, a crash, or the vehicle in a hand; "
+                "the filters' error there weighs heavily in the RMS)")
+        if t_first - skip >= 10.0:
+            text += f"; --until {math.floor(t_first):g} scores what comes before"
+        elif float(rel[-1]) - t_last >= 10.0:
+            text += f"; --skip {math.ceil(t_last):g} scores what comes after"
+        notes.append(text)
     if t.size > 1:
         rate = 1.0 / float(np.median(np.diff(t)))
         if abs(rate / 250.0 - 1.0) > 0.1:  # said only where it matters (a log at 250 Hz got it too)

@@ -176,7 +176,10 @@ def default_values(name: str, cost: str = "filter") -> dict:
 
 def load_params_file(path):
     """Read a ``best_<filter>.json`` written by :func:`run_tune`: ``(filter name, params)``."""
-    data = json.loads(Path(path).read_text(encoding="utf-8"))
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:  # json.JSONDecodeError is a ValueError
+        raise TuneError(f"not a best_<filter>.json written by `quadsitl tune` ({exc})") from None
     try:
         name, values = data["filter"], data["params"]
     except (KeyError, TypeError):

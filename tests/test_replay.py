@@ -343,3 +343,56 @@ def test_the_scoring_window_is_refused_only_when_it_holds_no_sample():
         _check_window(20.0, 20.5, None, False)
     with pytest.raises(NothingToScore, match="--until 20 s ends before the default --skip 30 s"):
         _check_window(100.0, 30.0, 20.0, True)
+
+
+def test_a_replay_says_when_restarts_or_a_flip_dominate_its_scores():
+    # ardusub_small.tlog carries RAW_IMU at telemetry rate (2 Hz) whose interval jitters around
+    # MAX_DT_S: the filters restart on about every other sample (measured 270 of 528), so the
+    # scores are the restarts', and the replay says so
+    res = replay(_real("ardusub_small.tlog"), CoreConfig(attitude=("dcm",)), autopilot_dcm=False)
+    n = res.core_counters["gaps_reset"]
+    assert n > 0.01 * res.frames
+    assert any(f"exceeded 0.5 s {n} times in {res.frames} samples" in x and "measure restarts" in x
+               for x in res.notes), res.notes
+    # log171 ends upside down (the autopilot's roll beyond 90 deg from 227.5 s): said, with the
+    # --until that leaves it out; with that --until, no such note
+    whole = replay(_real("dronekit_la_log171.bin"), CoreConfig(attitude=("dcm",)), autopilot_dcm=False)
+    flip = [x for x in whole.notes if "roll is beyond 90 deg" in x]
+    assert len(flip) == 1 and "227.5-" in flip[0] and "--until 227 scores what comes before" in flip[0], whole.notes
+    assert any("1 gap(s) over 0.5 s" in x for x in whole.notes)  # one gap in 11916 samples: not "restarts"
+    before = replay(_real("dronekit_la_log171.bin"), CoreConfig(attitude=("dcm",)), autopilot_dcm=False,
+                    until_s=227.0)
+    assert not any("roll is beyond 90 deg" in x for x in before.notes)
+
+
+def test_a_replay_names_a_lost_filter_a_sitl_log_and_a_plane():
+    # erle with every filter's own defaults: Suh's tilt runs away (118.7 / 28.0 deg roll / pitch
+    # RMS, docs/replay.md's table), far beyond the few degrees of a filter that tracks: named
+    r = CliRunner().invoke(main, ["replay", _real("erle_pxf_Loiter_RTL.bin"), "--tuning", "defaults", "--attitude",
+                                  "suh", "--no-autopilot-dcm", "--json", "--quiet"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.output)
+    assert out["attitude_rmse_deg"]["suh"]["roll"] > 30.0
+    assert any(n.startswith("suh: roll or pitch more than 30 deg RMS") for n in out["notes"]), out["notes"]
+    # the tuned default tracks there (2.26 / 2.74 deg): no such note
+    ok = replay(_real("erle_pxf_Loiter_RTL.bin"), CoreConfig(attitude=("suh",), params=dict(FLIGHT_PARAMS)),
+                autopilot_dcm=False)
+    assert max(ok.attitude_rmse_deg["suh"]["roll"], ok.attitude_rmse_deg["suh"]["pitch"]) < 30.0
+    assert not any("lost the attitude" in n for n in ok.notes)
+    # the VTOL tlog comes from ArduPlane SITL with AHRS_EKF_TYPE 10: its attitude is the
+    # simulator's state echoed back, and planes are out of scope; both said
+    vtol = replay(_real("uavlogviewer_vtol.tlog"), CoreConfig(attitude=("dcm",)), autopilot_dcm=False)
+    assert any(n.startswith("AHRS_EKF_TYPE 10") for n in vtol.notes)
+    assert any(n.startswith("ArduPlane:") for n in vtol.notes)
+
+
+def test_an_nmea_capture_or_a_non_json_params_file_is_refused_saying_what_it_is(tmp_path):
+    nmea = tmp_path / "gps.log"
+    nmea.write_bytes(b"$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47\r\n" * 20)
+    r = CliRunner().invoke(main, ["replay", str(nmea)])
+    assert r.exit_code == 2 and "looks like NMEA text" in r.output and "estimate --gps-serial" in r.output, r.output
+    bad = tmp_path / "best.json"
+    bad.write_text("not json")
+    r = CliRunner().invoke(main, ["replay", str(nmea), "--params", str(bad)])
+    assert r.exit_code == 2 and r.output.startswith(f"quadsitl replay: --params {bad}: not a best_<filter>.json"), \
+        r.output

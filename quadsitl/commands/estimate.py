@@ -85,8 +85,9 @@ def core_options(f):
     return f
 
 
-def load_params(files) -> dict:
-    """{filter name: params} from `quadsitl tune` result files; exit 2 on a bad file."""
+def load_params(files, command: str | None = None) -> dict:
+    """{filter name: params} from `quadsitl tune` result files; exit 2 on a bad file (the
+    message names ``command``: the running subcommand's, by default)."""
     from quadsitl.tune import TuneError, load_params_file
 
     out = {}
@@ -94,7 +95,10 @@ def load_params(files) -> dict:
         try:
             name, params = load_params_file(path)
         except (TuneError, ValueError, TypeError) as exc:
-            click.echo(f"quadsitl: --params {path}: {exc}", err=True)
+            if command is None:
+                ctx = click.get_current_context(silent=True)
+                command = ctx.info_name if ctx is not None and ctx.parent is not None else None
+            click.echo(f"quadsitl{' ' + command if command else ''}: --params {path}: {exc}", err=True)
             sys.exit(2)
         out[name] = params
     return out
