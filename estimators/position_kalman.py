@@ -440,9 +440,11 @@ class PositionKalman(PositionFilterState):
 
     # ----------------------------------------------------------------------------- baro
     def baro_rate_variance(self, dt: float, alpha: float) -> float:
-        """Measurement variance given to one low-passed baro rate sample, (m/s)^2: the output
-        variance of the differentiate-then-low-pass chain inflated to its equivalent white
-        sequence, ``2 (1 - alpha) sigma_h^2 / dt^2`` (docs, 'barometer rate')."""
+        """Measurement variance given to one low-passed baro rate sample, (m/s)^2:
+        ``2 (1 - alpha) sigma_h^2 / dt^2``, the chain's white-noise output variance times
+        ``(1 + alpha) / (1 - alpha)``: a measured choice that covers the low-pass's lag error
+        (~tau |a_z|), not the white noise alone (docs/position_and_calibration.md, 'Barometer
+        rate')."""
         return 2.0 * (1.0 - alpha) * self.params.baro_alt_noise_m**2 / (dt * dt)
 
     def fuse_baro(self, baro: BaroSample) -> FuseResult:

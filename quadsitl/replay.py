@@ -369,7 +369,8 @@ def autopilot_dcm_config(stream: SensorStream, base: CoreConfig) -> tuple:
                  "kp": kp, "kp_yaw": kp_yaw, "gps_accel": gps, "compass": compass, "accel_yaw": dcm_p.accel_yaw,
                  "loop_hz": loop_hz, "declination": "COMPASS_DEC" if "COMPASS_DEC" in prm else "as the main run",
                  "declination_deg": decl,
-                 "autodec": None if autodec is None else (autodec[0], math.degrees(autodec[1]))}
+                 "autodec": None if autodec is None else (autodec[0], math.degrees(autodec[1])),  # boot clock
+                 "autodec_into_log_s": None if autodec is None else autodec[0] - imu_t}
 
 
 def _autopilot_dcm(stream: SensorStream, base: CoreConfig, t: np.ndarray, keep: np.ndarray, trim,

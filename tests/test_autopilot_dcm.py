@@ -168,6 +168,8 @@ def test_our_dcm_set_up_as_ardupilots_is_closer_to_its_dcm_than_to_its_ekf_setti
     assert v["roll"] < 0.6 * main["roll"] and v["pitch"] < 0.5 * main["pitch"]
     assert v["yaw"] < 2.5
     st = ap["settings"]
+    # autodec = (boot-clock time, deg): home set at 61.285 s after boot, i.e. 49.8 s after the
+    # log's first IMU sample at 11.46 s (EV 25 in the log); the note below counts from the log
     assert st["declination_deg"] == 0.0 and st["autodec"][0] == pytest.approx(61.285, abs=0.05)
     assert st["autodec"][1] == pytest.approx(12.4, abs=0.2) and st["loop_hz"] == 400.0
     # and the main comparison says that the autopilot's heading changed reference at home

@@ -226,7 +226,7 @@ def test_report_params_files_and_tuning_are_documented(tmp_path):
 
 def test_report_plots_are_written(tmp_path):
     # the report's figures from one short flight: every PNG named, a real PNG, not empty
-    pytest.importorskip("matplotlib")
+    import matplotlib  # noqa: F401  (in the test extra: a missing one fails, it does not skip)
     from quadsitl.commands.report import fly_one, make_plots
 
     r = fly_one(("thesis", 1, 16.0, True))

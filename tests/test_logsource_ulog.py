@@ -186,7 +186,11 @@ def test_truncated_copies_read_or_refuse(tmp_path):
         try:
             s = open_log(p)
         except LogFormatError:
+            # cuts inside the header, the definitions or before the first IMU sample: refused
+            # (measured: every cut up to 20 000 bytes); from the first data on, a shorter log
+            assert n <= 20_000, n
             continue
+        assert n >= 60_000, n
         imu = s.of_kind("imu")
         assert s.kind == "ulog" and imu, n
         assert len(imu) <= 17070 and [e.t_s for e in s.events] == sorted(e.t_s for e in s.events)

@@ -51,12 +51,10 @@ def test_beta_follows_eq_3_12_and_params_are_validated():
 
 
 def _ahrs_history(p, imu, q0, with_mag=True):
-    """ahrs' Madgwick in its own frames, mapped back to NED/FRD. Only the comparison needs the
-    ``ahrs`` package (the ``test`` extra): without it that test skips, the rest still runs."""
-    ahrs_filters = pytest.importorskip(
-        "ahrs.filters", reason="the independent Madgwick implementation (package 'ahrs', in the 'test' extra) "
-        "is not installed: pip install -e '.[test]'"
-    )
+    """ahrs' Madgwick in its own frames, mapped back to NED/FRD. The ``ahrs`` package is in the
+    ``test`` extra: without it the comparison fails (until session 12 it skipped, which would
+    have hidden the strongest independent check of our Madgwick behind a broken install)."""
+    import ahrs.filters as ahrs_filters
     ah = ahrs_filters.Madgwick(frequency=1.0 / imu.dt[0], gain=p.beta_eff)
     q = np.asarray(q0) * T_Q
     out = np.empty((len(imu.dt), 4))

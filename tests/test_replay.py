@@ -129,7 +129,7 @@ def test_cli_own_tlog_json(hil_tlog):
 
 def test_cli_out_writes_the_figures(hil_tlog, tmp_path):
     # our own tlog: the reference is the recorded truth; two PNGs whose paths the JSON lists
-    pytest.importorskip("matplotlib", reason="the figures need the plot extra (pip install 'quadsitl[plot]')")
+    import matplotlib  # noqa: F401  (in the test extra: a missing one fails, it does not skip)
     path, n = hil_tlog
     out = tmp_path / "figs"
     r = CliRunner().invoke(main, ["replay", str(path), "--json", "--quiet", "--out", str(out), "--declination", "2.5"])
@@ -144,7 +144,7 @@ def test_cli_out_writes_the_figures(hil_tlog, tmp_path):
 
 def test_an_ardupilot_log_also_gets_our_dcm_against_its_own(tmp_path):
     # the comparison with ArduPilot's own DCM (AHR2 here) had a table and no figure
-    pytest.importorskip("matplotlib", reason="the figures need the plot extra (pip install 'quadsitl[plot]')")
+    import matplotlib  # noqa: F401  (in the test extra: a missing one fails, it does not skip)
     out = tmp_path / "figs"
     r = CliRunner().invoke(main, ["replay", _real("ardusub_small.BIN"), "--json", "--quiet", "--skip", "5",
                                   "--attitude", "dcm", "--out", str(out)])

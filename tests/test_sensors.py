@@ -186,7 +186,7 @@ def test_mag_field_matches_dip_and_declination_level_and_rotated():
 
 
 def test_mag_default_field_is_consistent_with_igrf_at_forli():
-    ppigrf = pytest.importorskip("ppigrf")
+    import ppigrf  # a runtime dependency: never skipped
     for year in (2014, 2025):
         be, bn, bu = (float(np.ravel(x)[0]) for x in ppigrf.igrf(12.04, 44.22, 0.03, datetime.datetime(year, 1, 1)))
         h = math.hypot(be, bn)

@@ -166,8 +166,7 @@ def test_heading_whole_degrees():
 
 
 def test_time_usec_rounds_not_truncates():
-    # 1.001 * 1e6 is 1000999.9999999999 in binary floating point
-    assert int(1.001 * 1e6) == 1000999
+    # 1.001 * 1e6 is 1000999.9999999999 in binary floating point: int() would give 1000999
     assert units.s_to_usec(1.001) == 1_001_000
     assert units.s_to_usec(0.004 * 3) == 12_000
 
