@@ -537,6 +537,19 @@ def _all_output_counted(out: _ReaderOutput):
             out.close()
 
 
+def _dataflash_cut_tail(reader) -> int:
+    """Bytes of a last message the file ends inside (a log cut mid-message: the logger stopped,
+    or the file was truncated), 0 when the last message is whole. DFReader's index holds the
+    start of every message, the partial last one included, and skips it silently."""
+    try:
+        ofs, mtype = max((o[-1], t) for t, o in enumerate(reader.offsets) if o)
+        need = int(reader.formats[mtype].len)
+    except (AttributeError, KeyError, TypeError, ValueError):
+        return 0
+    have = int(reader.data_len) - int(ofs)
+    return have if 0 < have < need else 0
+
+
 def _read_dataflash(path: str) -> SensorStream:
     from pymavlink import DFReader
 
@@ -622,6 +635,7 @@ def _read_dataflash(path: str) -> SensorStream:
                 stats.skipped_packets += 1
                 counts["bad_format"] = counts.get("bad_format", 0) + 1
         stats.skipped_bytes = max(0, int(getattr(reader, "data_len", 0)) - int(getattr(reader, "offset", 0)))
+        stats.truncated_tail_bytes = _dataflash_cut_tail(reader)
     # a damaged stretch: a "bad header" line per byte stepped over, then "Skipped N bad bytes"
     # (both of pymavlink's indexers); count each byte once, each stretch as one skip
     stats.skipped_bytes += max(printed.skipped_bytes, printed.bad_header)

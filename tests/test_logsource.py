@@ -137,3 +137,23 @@ def test_own_tlog_is_hil(tmp_path):
     assert isinstance(rec, HilRecording) and len(rec.frames) == n
     assert rec.frames[0].gps is not None and rec.frames[0].truth is not None
     assert (1, "ATTITUDE_QUATERNION") in rec.answers and (202, "ATTITUDE_QUATERNION") in rec.answers
+
+
+def test_a_dataflash_log_cut_inside_a_message_says_how_much_of_it_was_dropped(tmp_path):
+    # cut log171 exactly at the start of an IMU message (taken from DFReader's index of the whole
+    # file): the copy ends on a whole message, nothing is dropped; 5 bytes more and the copy
+    # ends inside that message: its 5 bytes are reported (DFReader drops them silently)
+    from pymavlink import DFReader
+
+    src = _real("dronekit_la_log171.bin")
+    whole = DFReader.DFReader_binary(src)
+    imu = whole.name_to_id["IMU"]
+    start = whole.offsets[imu][3000]
+    data = open(src, "rb").read()
+    for extra in (0, 5):
+        p = tmp_path / f"cut_{extra}.bin"
+        p.write_bytes(data[: start + extra])
+        s = open_log(p)
+        assert s.stats.truncated_tail_bytes == extra
+        assert s.stats.counts["IMU"] == 3000  # the cut message is not read, every earlier one is
+    assert open_log(src).stats.truncated_tail_bytes == 0
