@@ -599,6 +599,43 @@ def fix_time_of(item: ParseResult) -> float | None:
         return None
 
 
+_FIX_LINE = re.compile(rb"^\$[A-Z]{2}(GGA|RMC|GLL|GNS),")
+
+
+def capture_seconds(data: bytes) -> list[tuple[float | None, bytes]]:
+    """A recorded NMEA capture (one sentence a line; ``#`` lines are comments, as in gpsd's
+    regression captures) cut into the receiver's output cycles: ``[(utc_s, bytes)]``. A cycle
+    begins with the first sentence that reports a new fix time (GGA, RMC, GLL or GNS, any
+    talker) and holds every sentence up to the next one; before the first time, each GGA, RMC,
+    GLL or GNS without one begins a cycle (``utc_s`` None). The bytes are the capture's own,
+    line endings included."""
+    cycles: list[tuple[float | None, bytearray]] = []
+    current = None
+    for line in data.splitlines(keepends=True):
+        if line.startswith(b"#") or not line.strip():
+            continue
+        m = _FIX_LINE.match(line)
+        t = None
+        if m is not None:
+            fields = line.split(b"*")[0].split(b",")
+            index = 5 if m.group(1) == b"GLL" else 1
+            if len(fields) > index:
+                try:
+                    t = _time(fields[index].decode("ascii", "replace"), line)
+                except NmeaError:
+                    t = None
+        if t is not None and (current is None or current[0] is None or abs(t - current[0]) > EPOCH_MATCH_S):
+            current = (t, bytearray())
+            cycles.append(current)
+        elif current is None or (t is None and m is not None and current[0] is None and current[1]):
+            # before any time (a receiver without a fix leaves it empty): each fix sentence
+            # without a time begins a cycle of its own
+            current = (None, bytearray())
+            cycles.append(current)
+        current[1].extend(line)
+    return [(t, bytes(b)) for t, b in cycles]
+
+
 EPOCH_MATCH_S = 0.005
 """Two UTC times name the same fix when they agree to half the NMEA time field's 0.01 s."""
 

@@ -198,3 +198,68 @@ def test_a_hang_up_on_a_real_pty_ends_the_gps_not_the_estimator():
             break
     inp.close()
     assert inp.lost is not None and "hang-up" in inp.lost and any("lost" in t for t in said)
+
+
+@pytest.mark.skipif(not GPSD.is_dir(), reason=f"gpsd regression captures not present under {GPSD}")
+def test_a_real_receivers_capture_flies_through_the_estimators_serial_path(tmp_path):
+    # `quadsitl nmea --replay` sends the u-blox neo-m8n capture (VTG before GGA, GSV/GSA/GLL
+    # between) on a pty at 8x its own clock and 115200 baud (its 700 B cycles at 8 a second fit
+    # in 11.5 kB/s); `estimate --gps-serial` reads it while a hover flight runs in lock-step. It
+    # must pair exactly what the parser and pairer pair offline from the same bytes (23), count
+    # the other sentences as not used, and outlive the line's end (the replay closes the pty)
+    import subprocess
+    import sys
+
+    from quadsitl.commands.fly import free_udp_port, start_estimator, stop_process
+
+    capture = GPSD / "neo-m8n.log"
+    want, _ = fixes_of(capture.read_bytes())
+    nmea = subprocess.Popen([sys.executable, "-m", "quadsitl.cli", "nmea", "--port", "pty", "--replay", str(capture),
+                             "--speed", "8", "--baud", "115200", "--wait-consumer", "20", "--linger", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    est = None
+    try:
+        dev = nmea.stdout.readline().strip()
+        assert dev.startswith("/dev/"), nmea.stderr.read()
+        port = free_udp_port()
+        est = start_estimator(port, "dcm", "kalman", "auto", False, extra=("--gps-serial", dev, "--baud", "115200"))
+        subprocess.run([sys.executable, "-m", "quadsitl.cli", "sim", "--scenario", "hover", "--duration", "6",
+                        "--speed", "1", "--estimator", f"udp:127.0.0.1:{port}", "--quiet"], check=True,
+                       capture_output=True, timeout=120)
+        assert nmea.wait(timeout=30) == 0
+    finally:
+        stop_process(nmea)
+        if est is not None:
+            stop_process(est)
+    out, err = est.communicate()
+    assert est.returncode == 0, err
+    assert f", {len(want)} NMEA fixes, NMEA errors none, sentences not used " in out, out
+    assert "GPGSV" in out and "GNRMC" in out
+    assert "GPS serial line lost" in err and "Traceback" not in err
+
+
+def test_nmea_replay_sends_the_capture_as_it_is_and_refuses_what_is_not_one(tmp_path):
+    import subprocess
+    import sys
+
+    from protocol.nmea import capture_seconds
+
+    cap = tmp_path / "cap.log"
+    body = (b"# a comment line, as in gpsd's captures\n" + gga(10) + vtg(1.0) + s("GPGSV,1,1,01,10,45,180,40")
+            + gga(11) + vtg(2.0))
+    cap.write_bytes(body)
+    # the cycles: one per fix time, the comment gone, every other byte as it was
+    cycles = capture_seconds(body)
+    assert [t for t, _ in cycles] == [10.0, 11.0] and b"".join(d for _, d in cycles) == body.split(b"\n", 1)[1]
+    sent = tmp_path / "sent.nmea"
+    r = subprocess.run([sys.executable, "-m", "quadsitl.cli", "nmea", "--port", "pty", "--replay", str(cap),
+                        "--speed", "max", "--linger", "0", "--log", str(sent), "--seed", "4"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert sent.read_bytes() == body.split(b"\n", 1)[1]
+    assert "--seed: ignored with --replay" in r.stderr and "2 of the capture's 2 cycles" in r.stderr
+    junk = tmp_path / "junk.txt"
+    junk.write_text("hello\n")
+    r = subprocess.run([sys.executable, "-m", "quadsitl.cli", "nmea", "--port", "pty", "--replay", str(junk)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no NMEA sentence in the file" in r.stderr

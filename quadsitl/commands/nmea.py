@@ -23,7 +23,14 @@ for scripts: `gpsd -N -n -b -s 4800 -S 2947 /dev/pts/5`.
 Byte budget: a second with a fix takes 107-118 bytes (109 in the thesis scenario; up to 126
 with a magnetic course and a 3-digit geoid), 64 without a fix. 8N1 spends 10 bits a byte, so
 4800 baud carries 480 B/s: the pair fills 22-25 % of each second (0.22-0.25 s of line time).
-Below 1200 baud a worst-case second no longer fits and the command refuses to start. Ctrl-C (or SIGTERM) stops cleanly and prints a summary on stderr."""
+Below 1200 baud a worst-case second no longer fits and the command refuses to start. Ctrl-C (or SIGTERM) stops cleanly and prints a summary on stderr.
+
+--replay FILE sends a recorded receiver's output instead (for example gpsd's regression
+captures): the file's bytes as they are, cut into the receiver's output cycles at each new fix
+time (GGA, RMC, GLL, GNS), one cycle at a time on the cycles' own clock (1 s apart where the
+capture gives no time), at --speed; --scenario, --duration and --seed are then ignored. A
+receiver that sent more than the line carries at --baud (a u-blox at 9600 sends up to 760 B a
+second) falls behind, and whole cycles are dropped and counted."""
 
 
 def _speed(ctx, param, value):
@@ -59,12 +66,30 @@ def _speed(ctx, param, value):
                    "what is queued before closing (a pty loses unread bytes when it closes).")
 @click.option("--log", "log_path", type=click.Path(dir_okay=False, writable=True), default=None,
               help="Also write every byte sent to this file.")
-def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, log_path):
+@click.option("--replay", "replay_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Send this recorded NMEA capture instead of the simulator's GPS (see above).")
+def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, log_path, replay_path):
     from protocol.serial_link import SerialLinkError
     from quadsitl.nodes.nmea_out import attach_nmea
     from sitl.simulation import Simulation
 
-    sc = _load_scenario(scenario_name, duration, seed)
+    cycles = None
+    if replay_path is not None:
+        from protocol.nmea import capture_seconds
+        from quadsitl.commands.estimate import _given
+
+        cycles = capture_seconds(open(replay_path, "rb").read())
+        if not any(data.lstrip().startswith(b"$") or b"\n$" in data for _, data in cycles):
+            click.echo(f"quadsitl nmea: --replay {replay_path}: no NMEA sentence in the file (a line beginning "
+                       "with $)", err=True)
+            sys.exit(2)
+        unused = [opt for opt, name in (("--scenario", "scenario_name"), ("--duration", "duration"),
+                                        ("--seed", "seed")) if _given(name)]
+        if unused:
+            click.echo(f"quadsitl nmea: {', '.join(unused)}: ignored with --replay (the capture is sent as it is)",
+                       err=True)
+    else:
+        sc = _load_scenario(scenario_name, duration, seed)
     check_output_file(log_path, "--log", "nmea")
     log = open(log_path, "wb") if log_path else None
     try:
@@ -80,14 +105,16 @@ def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, 
 
     old_term = signal.signal(signal.SIGTERM, on_term)
     interrupted = False
-    sim = Simulation(sc, record=False)
+    sim = Simulation(sc, record=False) if cycles is None else None
     wall0 = None
     try:
         if wait_s > 0 and not out.line.wait_consumer(wait_s):
             click.echo(f"quadsitl nmea: nobody opened {device} within {wait_s:g} s; sending anyway",
                        err=True)
         wall0 = time.monotonic()
-        while not sim.done:
+        if cycles is not None:
+            _send_capture(out, cycles, speed, wall0, log)
+        while sim is not None and not sim.done:
             frame = sim.sense()
             if frame.gps is not None:
                 if speed is not None:
@@ -111,9 +138,39 @@ def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, 
     c = out.counters
     wall = time.monotonic() - wall0 if wall0 is not None else 0.0
     line = out.line.counters
+    what = "seconds" if cycles is None else f"of the capture's {len(cycles)} cycles"
     click.echo(
-        f"quadsitl nmea: {c['seconds']} seconds, {c['bytes']} B at {baud} baud in {wall:.1f} s wall"
-        + (f", {line['writes_dropped']} seconds dropped" if line["writes_dropped"] else "")
+        f"quadsitl nmea: {c['seconds']} {what}, {c['bytes']} B at {baud} baud in {wall:.1f} s wall"
+        + (f", {line['writes_dropped']} {'seconds' if cycles is None else 'cycles'} dropped"
+           if line["writes_dropped"] else "")
         + (" (interrupted)" if interrupted else ""), err=True)
     if interrupted:
         sys.exit(130)
+
+
+MAX_CYCLE_GAP_S = 5.0
+"""A capture's cycles more than this far apart in fix time (or out of order: a receiver's clock
+jump, midnight) are sent 1 s apart instead."""
+
+
+def _send_capture(out, cycles, speed, wall0, log) -> None:
+    """Write ``cycles`` (protocol.nmea.capture_seconds) to the line, each at its own time on the
+    capture's clock divided by ``speed`` (None: at once, each drained before the next)."""
+    due, prev = 0.0, None
+    for k, (t, data) in enumerate(cycles):
+        if k:
+            ok = prev is not None and t is not None and 0.0 < t - prev <= MAX_CYCLE_GAP_S
+            due += (t - prev) if ok else 1.0
+        prev = t
+        if speed is not None:
+            lag = due / speed - (time.monotonic() - wall0)
+            if lag > 0:
+                time.sleep(lag)
+        out.line.write(data)
+        if not out.line.paced:
+            out.line.drain()
+        if log is not None:
+            log.write(data)
+            log.flush()
+        out.counters["seconds"] += 1
+        out.counters["bytes"] += len(data)
