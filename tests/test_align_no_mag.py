@@ -98,7 +98,12 @@ def test_compass_inside_the_wait_aligns_by_triad(name):
     c = f.counters
     assert c["aligned_without_mag"] == 0 and c["heading_late"] == 0
     assert c["unaligned"] == int(np.argmax(has_mag))
-    assert np.degrees(np.abs(heading_error(est, q)))[t > 1.0].max() < 2.0
+    # the TRIAD heading from one sample: the field's noise 0.002 on its 0.49 horizontal part
+    # (0.23 deg, 1 sigma) and the accelerometer's 0.02 m/s^2 / g = 0.12 deg of tilt times
+    # tan(dip) = 1.78 (0.21 deg): 0.31 deg combined, 3 sigma = 0.94; the filter then averages
+    # it down. Measured max after 1 s: 0.35 Suh, 0.30 Ferrarese here, at most 0.82 (Ferrarese,
+    # just after the alignment) on seeds 10-19
+    assert np.degrees(np.abs(heading_error(est, q)))[t > 1.0].max() < 1.0
 
 
 def test_heading_turn_matches_scipy():

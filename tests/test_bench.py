@@ -111,7 +111,11 @@ def test_data_is_the_flight_not_the_climb(data):
     # a_n is the kinematic acceleration: R_nb f_b + g with the true attitude; hovering, it is far
     # below g (the specific force itself is about g)
     assert np.all(np.linalg.norm(data.a_n, axis=1) < 0.5 * 9.80665)
-    assert np.all(np.abs(np.linalg.norm(data.accel_b, axis=1) - 9.80665) < 3.0)
+    # and the specific force f = R' (a_n - g): | |f| - g | <= |a_n| (triangle inequality), plus
+    # the thesis accelerometer's noise (3 sigma on each axis, 3 sqrt(3) 0.063 = 0.33 m/s^2) and
+    # bias (0.0065 m/s^2): 0.35; measured slack 0.72 m/s^2 (max dev 0.49, max |a_n| 2.9)
+    dev = np.abs(np.linalg.norm(data.accel_b, axis=1) - 9.80665)
+    assert np.all(dev <= np.linalg.norm(data.a_n, axis=1) + 0.35)
 
 
 def test_everyone_gets_the_same_data(data):

@@ -32,6 +32,12 @@ from sitl.scenario import load_scenario
 from sitl.simulation import Simulation
 
 DURATION_S = 40.0
+# tilt RMS / accelerometer-alone tilt RMS (14.6 deg on this deterministic flight): 0.5 is the
+# derivation above (a low-pass of >= 1 s on a 0.05-0.5 Hz disturbance); each filter's time
+# constant is longer and it does far better: measured 0.132 DCM (1/kp = 5 s), 0.193 Madgwick,
+# 0.049 Suh, 0.066 Ferrarese. No closed form for the flight's spectrum: bound = 1.5 x the
+# measured ratio (rounded up), so a filter leaking twice the disturbance fails
+TILT_RATIO = {"dcm": 0.2, "madgwick": 0.29, "suh": 0.075, "ferrarese": 0.1}
 SKIP_S = 10.0  # the take-off: scored after the climb, as the thesis scored a flight in the air
 
 
@@ -80,7 +86,7 @@ def test_attitude_rmse_within_sensor_model_bounds(flight, name):
     e = np.degrees(euler_error(flight["q"][name][k0:], flight["truth"]["q_nb"][k0:]))
     rms = _rms(e)
     tilt = math.hypot(rms[0], rms[1])
-    assert tilt < 0.5 * raw, (name, rms, raw)
+    assert tilt < TILT_RATIO[name] * raw, (name, rms, raw, tilt / raw)
     assert rms[2] < 3.7, (name, rms)
 
 

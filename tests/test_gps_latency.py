@@ -389,9 +389,18 @@ def test_an_attitude_filter_told_the_delay_compares_like_with_like(name):
     # alone would read a 17 deg tilt) and its GPS acceleration, the mean over each 1 s GPS
     # interval (the 1 Hz velocity difference), given on the fix's frame as the core does. WHEN
     # the fixes arrive 0.3 s late. THEN a filter told gps_delay_s = 0.3 keeps its tilt within
-    # 0.5 deg of the same filter given the fixes on time, while the one not told compares a
-    # window 0.3 s off, a mismatch of 3 m/s^2 x 0.3 s / 1 s = 0.9 m/s^2 at the shove's edges
-    # (5 deg of apparent tilt), and strays by over twice the told one's difference plus 0.3 deg.
+    # a tenth of the not-told filter's stray of the same filter given the fixes on time, while
+    # the one not told compares a window 0.3 s off, a mismatch of 3 m/s^2 x 0.3 s / 1 s =
+    # 0.9 m/s^2 at the shove's edges (5 deg of apparent tilt).
+    # Bounds: a filter's tilt answers the window mismatch linearly (checked: told 0.2 s of the
+    # 0.3 s, the 0.1 s left gives a third of the not-told stray for DCM and Ferrarese), so
+    # diff_not / 10 is the stray of a residual misalignment of DELAY / 10 = 0.03 s (8 frames);
+    # the told filter aligns exactly (75 frames), leaving only the noise floor (accel 0.01 m/s^2
+    # per sample: measured diff_told 0.003-0.02 deg DCM, 0.01-0.07 Suh/Ferrarese, 0.09-0.30
+    # Madgwick, whose beta gain passes the most noise, on seeds 1-10 and this one, against
+    # diff_not / 10 = 0.10, 0.21, 0.20, 0.38). A delay under-applied by 0.1 s fails every filter.
+    # The not-told stray must stand above the tilt noise floor of the on-time filters (at most
+    # 0.28 deg, Madgwick, on those seeds): > 0.5 deg (measured 1.0 DCM to 3.8 Madgwick).
     from helpers_kalman import simulate
 
     from quadsitl.estimation import ATTITUDE_FILTERS
@@ -423,8 +432,8 @@ def test_an_attitude_filter_told_the_delay_compares_like_with_like(name):
         tilt[label] = err
     diff_told = np.abs(tilt["told"] - tilt["on time"]).max()
     diff_not = np.abs(tilt["not told"] - tilt["on time"]).max()
-    assert diff_told < 0.5, (diff_told, diff_not)
-    assert diff_not > 2 * diff_told + 0.3, (diff_told, diff_not)
+    assert diff_not > 0.5, (diff_told, diff_not)
+    assert diff_told < diff_not / 10, (diff_told, diff_not)
 
 
 def test_fly_says_when_the_estimator_is_not_told_the_scenarios_latency(tmp_path):

@@ -77,11 +77,16 @@ def test_gps_dilution_and_accuracy_are_read_apart():
 
 
 def test_dataflash_other_versions_read():
-    for name in ("erle_pxf_plane_329.BIN", "ardusub_small.BIN"):
+    # at rest the specific force is g up (FRD: z < 0). ArduSub: 5 % as above (measured 0.1 %
+    # low, tilt 1.7 deg). The 2014 ArduPlane log reads 5.7 % high in its first 2 s (8 deg of
+    # tilt, rolling at 3 deg/s: handled, not on a bench, uncalibrated): 10 %. A unit slip
+    # (g, mG, cm/s^2) is a factor 10 or more, a sign or axis slip fails the z check (cos 8 deg)
+    for name, tol in (("erle_pxf_plane_329.BIN", 0.10), ("ardusub_small.BIN", 0.05)):
         s = open_log(_real(name))
         assert s.stats.counts["IMU"] > 100
         acc = np.array([i.accel_b for i in _first_seconds(s, "imu")])
-        assert 8.0 < np.linalg.norm(acc.mean(0)) < 12.0
+        assert abs(np.linalg.norm(acc.mean(0)) - GRAVITY) < tol * GRAVITY, name
+        assert acc.mean(0)[2] < -0.95 * np.linalg.norm(acc.mean(0)), name
 
 
 def test_corrupted_qgc_tlog_counts_skips():

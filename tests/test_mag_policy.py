@@ -104,8 +104,8 @@ def test_a_garbage_first_reading_does_not_switch_the_compass_off(name):
     # reference is below 10, i.e. 1 + 99 (1 - dt_m / tau)^n < 10 with dt_m = 16 ms: n = 298
     # readings, 4.8 s. THEN the skips stop there (within a reading or two of n); a skipped
     # reading is exactly an absent one (the run equals, bit for bit, the same run with those
-    # readings removed); and after them the compass works: the heading error at 30 s is below
-    # half the initial 30 deg.
+    # readings removed); and after them the compass works: the heading error at 30 s (25 s of
+    # compass from 4.8 s, 27 deg left then) is within each filter's own loop (HEADING_AT_30S).
     n = int(30.0 / DT)
     t = np.arange(n) * DT
     q = np.tile(F.quat_from_euler(0.0, 0.0, 1.0), (n, 1))
@@ -135,7 +135,31 @@ def test_a_garbage_first_reading_does_not_switch_the_compass_off(name):
     absent[skipped] = np.nan
     est_absent, none = fly(absent)
     assert none == [] and np.array_equal(est, est_absent)
-    assert np.degrees(np.abs(heading_error(est[-1:], q[-1:])))[0] < 15.0
+    err = np.degrees(np.abs(heading_error(est[-1:], q[-1:])))[0]
+    assert err < HEADING_AT_30S[name], (name, err)
+
+
+# deg, the heading error at 30 s of test_a_garbage_first_reading_does_not_switch_the_compass_off,
+# from each filter's compass loop (noise-free data, so no noise term):
+HEADING_AT_30S = {
+    # PI loop kp_yaw = 0.2 /s, ki_yaw = 0.01 /s^2: critically damped at sqrt(ki_yaw) = 0.1 rad/s,
+    # e(t) = e0 (1 - 0.1 t) exp(-0.1 t) overshoots to e0 exp(-2) = 0.135 e0 (4.1 deg of 30) at
+    # 20 s and is 3.3 deg at 25.2 s; the held correction's decay between compass samples
+    # (yaw_p_decay_tau_s) slows the loop: measured 4.27. Bound 1.5 x the overshoot peak
+    "dcm": 6.0,
+    # the gradient closes 30 deg at <= 2 beta (4.7 deg/s) once its gate re-references (~7 s),
+    # leaving the chatter 2 beta dt = 2 x 0.041 x 0.004 rad = 0.019 deg; measured 0.010
+    "madgwick": 0.019,
+    # scalar (heading, bias) Kalman with Suh's R (mag_noise_var 0.001 / cos^2 dip), start
+    # covariance and gyro noise, compass every 16 ms from 4.8 s: 0.025-0.027 deg at 30 s (the
+    # bias estimate's 1/t tail); the 3-axis filter couples a little more: measured 0.030.
+    # Bound 2 x the scalar model
+    "suh": 0.05,
+    # scalar (quaternion z, bias) Kalman with q_att, q_gyro_bias, meas_var, the start covariance,
+    # the first reading fused and the compass every 16 ms from 4.8 s: 1.90 deg at 30 s (the bias
+    # loop's slow overshoot, -3.0 at 15 s); measured 1.93. Bound 1.3 x the model
+    "ferrarese": 2.5,
+}
 
 
 @pytest.mark.parametrize("name", ["dcm", "madgwick"])

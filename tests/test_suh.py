@@ -435,8 +435,12 @@ def test_adaptive_external_acceleration_limits_tilt_error():
     # GIVEN a static vehicle shaken by a 4 m/s^2 north acceleration for 1 s that the filter is
     # not told about; without adaptation the accelerometer update leans the estimate toward
     # the apparent vertical (atan(4/9.8) = 22 deg away) with a 0.1 s time constant; Suh's
-    # residual test (S.33) detects it within M1 samples and inflates R_a, so the tilt error
-    # must stay below half of the non-adaptive one.
+    # residual test (S.33) takes the current sample's residual into its window, so it detects
+    # the burst on its first sample and inflates R_a (Q_a ~ 16/3 (m/s^2)^2 against R_a 0.004).
+    # THEN over the burst the tilt error stays within the adaptive filter's own noise floor
+    # before it (1-2 s) plus one sample of the non-adaptive lean (0.45 deg: what a detection on
+    # the first sample lets through): ~0.5 deg; measured 0.08 here, 0.05-0.16 on seeds +3..+8,
+    # against 18.8 deg without adaptation. A detection one sample late leans 0.9 deg.
     dt = 0.01
     n = int(6 / dt)
     a_n = np.zeros((n, 3))
@@ -449,11 +453,14 @@ def test_adaptive_external_acceleration_limits_tilt_error():
     for adaptive in (True, False):
         f = SuhFilter(SuhParams(adaptive_ext_acc=adaptive), q0=q_true)
         est = run(f, gyro, accel, mag, dt)
-        errs[adaptive] = max(np.degrees(np.arccos(np.clip(tilt_b(e) @ tilt_b(q_true), -1, 1))) for e in est)
+        errs[adaptive] = np.array([np.degrees(np.arccos(np.clip(tilt_b(e) @ tilt_b(q_true), -1, 1))) for e in est])
         if adaptive:
             assert f.counters["ext_acc"] >= 90  # the burst lasts 100 samples
-    assert errs[False] > 5.0  # the disturbance is real
-    assert errs[True] < 0.5 * errs[False]
+    assert errs[False].max() > 5.0  # the disturbance is real
+    floor = errs[True][100:200].max()
+    lean = errs[False][200] - errs[False][199]  # one disturbed sample without adaptation
+    burst = errs[True][200:300].max()
+    assert burst < floor + lean, (burst, floor, lean)
 
 
 def test_gps_acceleration_removes_the_disturbance():
