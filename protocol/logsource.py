@@ -634,8 +634,10 @@ def _read_dataflash(path: str) -> SensorStream:
                 # a message whose format (FMT) the damage changed: without the fields we read
                 stats.skipped_packets += 1
                 counts["bad_format"] = counts.get("bad_format", 0) + 1
-        stats.skipped_bytes = max(0, int(getattr(reader, "data_len", 0)) - int(getattr(reader, "offset", 0)))
         stats.truncated_tail_bytes = _dataflash_cut_tail(reader)
+        # bytes the reader never reached, less the cut last message (counted apart, above)
+        unread = int(getattr(reader, "data_len", 0)) - int(getattr(reader, "offset", 0))
+        stats.skipped_bytes = max(0, unread - stats.truncated_tail_bytes)
     # a damaged stretch: a "bad header" line per byte stepped over, then "Skipped N bad bytes"
     # (both of pymavlink's indexers); count each byte once, each stretch as one skip
     stats.skipped_bytes += max(printed.skipped_bytes, printed.bad_header)

@@ -599,18 +599,23 @@ def fix_time_of(item: ParseResult) -> float | None:
         return None
 
 
-_FIX_LINE = re.compile(rb"^\$[A-Z]{2}(GGA|RMC|GLL|GNS),")
+EPOCH_MATCH_S = 0.005
+"""Two UTC times name the same fix when they agree to half the NMEA time field's 0.01 s."""
+
+
+_FIX_LINE = re.compile(rb"^\$[A-Z]{2}(" + "|".join(["GGA", *EPOCH_TYPES]).encode() + rb"),")
 
 
 def capture_seconds(data: bytes) -> list[tuple[float | None, bytes]]:
     """A recorded NMEA capture (one sentence a line; ``#`` lines are comments, as in gpsd's
     regression captures) cut into the receiver's output cycles: ``[(utc_s, bytes)]``. A cycle
     begins with the first sentence that reports a new fix time (GGA, RMC, GLL or GNS, any
-    talker) and holds every sentence up to the next one; before the first time, each GGA, RMC,
-    GLL or GNS without one begins a cycle (``utc_s`` None). The bytes are the capture's own,
+    talker) and holds every sentence up to the next one; before the first time, a cycle
+    (``utc_s`` None) ends where the fix sentence type that began it comes again. The bytes are the capture's own,
     line endings included."""
     cycles: list[tuple[float | None, bytearray]] = []
     current = None
+    opener = None  # the fix sentence type that began the current untimed cycle
     for line in data.splitlines(keepends=True):
         if line.startswith(b"#") or not line.strip():
             continue
@@ -618,26 +623,26 @@ def capture_seconds(data: bytes) -> list[tuple[float | None, bytes]]:
         t = None
         if m is not None:
             fields = line.split(b"*")[0].split(b",")
-            index = 5 if m.group(1) == b"GLL" else 1
+            index = EPOCH_TYPES.get(m.group(1).decode(), 1)  # GGA's time is field 1
             if len(fields) > index:
                 try:
                     t = _time(fields[index].decode("ascii", "replace"), line)
                 except NmeaError:
                     t = None
+        kind = m.group(1) if m is not None else None
         if t is not None and (current is None or current[0] is None or abs(t - current[0]) > EPOCH_MATCH_S):
             current = (t, bytearray())
             cycles.append(current)
-        elif current is None or (t is None and m is not None and current[0] is None and current[1]):
-            # before any time (a receiver without a fix leaves it empty): each fix sentence
-            # without a time begins a cycle of its own
+        elif current is None or (t is None and kind is not None and current[0] is None and kind == opener):
+            # before any time (a receiver without a fix leaves it empty): the fix sentence that
+            # began the last cycle, seen again, begins the next
             current = (None, bytearray())
             cycles.append(current)
+            opener = None
+        if current[0] is None and opener is None and kind is not None:
+            opener = kind
         current[1].extend(line)
     return [(t, bytes(b)) for t, b in cycles]
-
-
-EPOCH_MATCH_S = 0.005
-"""Two UTC times name the same fix when they agree to half the NMEA time field's 0.01 s."""
 
 
 class GgaVtgPairer:
@@ -650,7 +655,10 @@ class GgaVtgPairer:
     before GGA (u-blox: RMC, VTG, GGA) are paired when a fix sentence (RMC, GLL, GNS:
     :data:`EPOCH_TYPES`) before the VTG names the GGA's second. The fix time of every GGA, RMC,
     GLL and GNS marks the second under way: a GGA or VTG of an earlier second still waiting is
-    dropped then, so a VTG is never paired with the GGA of another second. An error (checksum,
+    dropped then, so a VTG is never paired across a fix sentence of another second. What the
+    stream cannot tell: a receiver that sends VTG before GGA and no RMC, GLL or GNS at all
+    looks exactly like a GGA-then-VTG receiver, and is paired one second off (its VTG with the
+    previous second's GGA); no capture here does it, and such a receiver needs RMC or GLL on. An error (checksum,
     truncation, a bad field) discards whatever is waiting and forgets the second under way (the
     damaged sentence may have begun the next one). ``push(item, t_s)`` takes every item :meth:`NmeaParser.feed` returns; ``counters``
     counts ``fixes``, ``unpaired_gga``, ``unpaired_vtg``."""
@@ -685,6 +693,8 @@ class GgaVtgPairer:
             self._epoch = utc
 
     def _fix(self, gga: GgaSentence, vtg: VtgSentence, t_s: float | None) -> GpsFix:
+        if self._vtg is not None and self._vtg is not vtg:  # an older VTG left waiting: not this pair's
+            self.counters["unpaired_vtg"] += 1
         self._gga = self._vtg = None
         self.counters["fixes"] += 1
         return pair_to_fix(gga, vtg, t_s, self.config)

@@ -465,8 +465,10 @@ class NmeaReader:
 
             try:
                 data = self._ser.read(max(1, self._ser.in_waiting))
-            except serial.SerialException as exc:
-                raise SerialLinkError(f"{self.path}: read failed (writer gone?): {exc}") from exc
+            except (serial.SerialException, OSError) as exc:
+                # in_waiting is an ioctl (TIOCINQ): on an unplugged USB device it raises a bare
+                # OSError (EIO) before pyserial's own read could wrap it
+                raise SerialLinkError(f"{self.path}: read failed (device gone?): {exc}") from exc
         self.bytes_read += len(data)
         return data
 

@@ -235,7 +235,8 @@ class TlogReader:
             hint = " (it looks like an ArduPilot DataFlash .bin log)" if head == _DATAFLASH_HEAD else ""
             if not hint and _NMEA_SENTENCE.search(bytes(self._data[:SNIFF_BYTES])):
                 hint = (" (it looks like NMEA text from a GPS receiver: replay reads MAVLink tlogs, DataFlash "
-                        "and ULog; NMEA goes to a serial line, `quadsitl estimate --gps-serial`)")
+                        "and ULog; `quadsitl nmea --port pty --replay FILE` puts a capture on a serial line, "
+                        "for `quadsitl estimate --gps-serial /dev/pts/N`)")
             raise NotATlogError(
                 f"{self.path}: no valid MAVLink tlog record in the first "
                 f"{min(self.size, SNIFF_BYTES)} bytes{hint}"

@@ -33,13 +33,13 @@ converge on the accelerometer/magnetometer in ~10-20 s at their default gains (d
 A real log shorter than four times this is scored from a quarter of its span instead
 (:func:`default_real_skip`)."""
 MAX_REFERENCE_GAP_S = 1.0
+"""A reference attitude is interpolated to an IMU time only between two samples at most this far apart."""
 RESTARTS_DOMINATE = 0.01
+"""A replay whose filters restarted (an IMU interval beyond MAX_DT_S) more often than this
+share of its samples says that its scores measure the restarts (telemetry tlogs at 2-4 Hz)."""
 LOST_TILT_DEG = 30.0
 """A filter whose roll or pitch RMS difference from the reference exceeds this has lost the
 attitude (a working filter is within a few degrees on these logs, docs/replay.md): said."""
-"""A replay whose filters restarted (an IMU interval beyond MAX_DT_S) more often than this
-share of its samples says that its scores measure the restarts (telemetry tlogs at 2-4 Hz)."""
-"""A reference attitude is interpolated to an IMU time only between two samples at most this far apart."""
 
 
 @dataclass
@@ -452,7 +452,7 @@ def replay_stream(stream: SensorStream, config: CoreConfig, skip_s: float | None
         notes.append(f"the in-flight compass calibration never started (fits refused: {why}; the residual rule "
                      f"assumes {config.mag_noise_std_t * 1e6:g} uT of noise): the filters used the log's field as "
                      "logged (an autopilot logs it already calibrated)")
-    lost = [n for n in names if max(rmse[n]["roll"], rmse[n]["pitch"]) > LOST_TILT_DEG]
+    lost = [n for n in names if any(rmse[n][a] > LOST_TILT_DEG for a in ("roll", "pitch"))]  # NaN: not lost
     if lost:
         notes.append(f"{', '.join(lost)}: roll or pitch more than {LOST_TILT_DEG:g} deg RMS from the reference: lost "
                      "the attitude rather than tracked it (replay --out draws where)")
@@ -522,17 +522,15 @@ class NothingToScore(ValueError):
     the filters run, with the recording's span in the message."""
 
 
-def _check_window(span_s: float, skip_s: float, until_s: float | None, default_skip: bool) -> None:
+def _check_window(span_s: float, skip_s: float, until_s: float | None) -> None:
     """A sample at ``t`` (s from the first) is scored when ``skip_s <= t <= until_s``: refuse a
-    window that holds none of ``[0, span_s]``."""
-    how = (f"the default --skip {skip_s:g} s for real logs (their first seconds are the vehicle at rest "
-           "and the autopilot's own start)" if default_skip else f"--skip {skip_s:g} s")
+    window that holds none of ``[0, span_s]`` (an explicit ``--skip``: the defaults adapt to the
+    recording and to ``--until`` instead)."""
     if span_s < skip_s:
         raise NothingToScore(f"nothing to score: the recording spans {span_s:.1f} s of IMU samples, all of it "
-                             f"inside {how}; give --skip below {span_s:.1f}")
+                             f"inside --skip {skip_s:g} s; give --skip below {span_s:.1f}")
     if until_s is not None and until_s < skip_s:
-        raise NothingToScore(f"nothing to score: --until {until_s:g} s ends before {how}"
-                             + ("; give a smaller --skip" if default_skip else ""))
+        raise NothingToScore(f"nothing to score: --until {until_s:g} s ends before --skip {skip_s:g} s")
 
 
 def default_real_skip(span_s: float) -> float:
@@ -547,8 +545,9 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
            igrf_from_log: bool = True, progress=None, until_s: float | None = None,
            autopilot_dcm: bool = True) -> ReplayResult:
     """Replay the recording at ``path`` (see the module docstring).  ``skip_s``: seconds at the
-    start left out of the scores (None: 0 for our tlogs, :data:`DEFAULT_SKIP_REAL_S` for real
-    logs); ``until_s``: score up to this many seconds after the first IMU sample
+    start left out of the scores (None: our tlogs from the plan's mission start the simulator
+    recorded, else 0; real logs :func:`default_real_skip`, and from the first sample when
+    ``until_s`` ends before that); ``until_s``: score up to this many seconds after the first IMU sample
     (e.g. to leave out a crash at the end).  ``igrf_from_log``: when the config keeps the default IGRF epoch and the log carries
     a GPS date, evaluate the IGRF at the log's date.  ``autopilot_dcm``: where an ArduPilot log
     holds its DCM's attitude, also score our DCM set up as that one against it
@@ -575,7 +574,7 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
                 note = (f"the recording ends before the plan's mission start ({rec.mission_start_s:g} s): scored "
                         "over the whole flight, take-off included, as fly does")
         if rec.frames:
-            _check_window(span, skip, until_s, False)
+            _check_window(span, skip, until_s)
         res = replay_hil(rec, cfg, skip, progress, until_s)
         if note:
             res.notes.insert(0, note)
@@ -584,15 +583,16 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
     short_note = None
     if imu_t:
         span = imu_t[-1] - imu_t[0]
-        if skip_s is None and default_real_skip(span) < DEFAULT_SKIP_REAL_S:
+        if skip_s is None:
             skip_s = default_real_skip(span)
-            short_note = (f"the log spans {span:.1f} s: scored from {skip_s:.1f} s, a quarter of it (the default "
-                          f"--skip for real logs is {DEFAULT_SKIP_REAL_S:g} s, for the filters' alignment)")
             if until_s is not None and until_s < skip_s:
-                skip_s, short_note = 0.0, (f"--until {until_s:g} s ends before a quarter of the log's "
-                                           f"{span:.1f} s: scored from its first sample")
-        _check_window(span, DEFAULT_SKIP_REAL_S if skip_s is None else float(skip_s), until_s,
-                      skip_s is None)
+                short_note = (f"--until {until_s:g} s ends before the default --skip ({skip_s:g} s, for the filters' "
+                              "alignment): scored from the first sample")
+                skip_s = 0.0
+            elif skip_s < DEFAULT_SKIP_REAL_S and span > 0.0:
+                short_note = (f"the log spans {span:.1f} s: scored from {skip_s:.1f} s, a quarter of it (the default "
+                              f"--skip for real logs is {DEFAULT_SKIP_REAL_S:g} s, for the filters' alignment)")
+        _check_window(span, float(skip_s), until_s)
     if igrf_from_log and rec.utc_date is not None and cfg.igrf_date == THESIS_EPOCH:
         cfg = dataclasses.replace(cfg, igrf_date=rec.utc_date)
     # automatic declination: until a 3D fix (or without one) the autopilot's own setting, not

@@ -156,10 +156,12 @@ def test_heading_is_true_north_when_declination_is_set():
     # the magnetic-frame state is the truth turned by -declination about down
     f = mw.MadgwickFilter(mw.MadgwickParams(mag_declination_rad=decl), q0=q[0])
     assert math.degrees(heading_error(f.q_magnetic, q[0])) == pytest.approx(-10.0, abs=1e-9)
-    qe0 = mw.batch(mw.MadgwickParams(mag_declination_rad=0.0), imu.gyro_b, imu.accel_b, imu.mag_b, imu.dt, q0=q[0])
-    # static and noise-free, the filter ends on the field's heading (10 deg east) to within its
-    # chatter 2 beta dt = 2 x 0.041 x 0.02 rad = 0.094 deg (the first assertion's); measured
-    # 0.037; a declination applied as another angle (wrong unit, sign, scale) is degrees off
+    qe0 = mw.batch(mw.MadgwickParams(mag_declination_rad=0.0, zeta=0.0), imu.gyro_b, imu.accel_b, imu.mag_b,
+                   imu.dt, q0=q[0])
+    # static and noise-free (and zeta = 0, as the first assertion: no bias feedback), the filter
+    # ends on the field's heading (10 deg east) to within its chatter 2 beta dt = 2 x 0.041 x
+    # 0.02 rad = 0.094 deg; a declination applied as another angle (wrong unit, sign, scale) is
+    # degrees off
     chatter = math.degrees(2 * mw.MadgwickParams().beta_eff * 0.02)
     assert math.degrees(heading_error(qe0[-1], q[-1])) == pytest.approx(-10.0, abs=chatter)
 

@@ -89,6 +89,16 @@ def test_a_new_second_drops_what_waits_from_the_last_one():
     assert fixes == [] and pairer.counters["unpaired_vtg"] == 1
 
 
+def test_a_waiting_vtg_pairs_only_with_a_gga_of_its_own_second():
+    # a VTG seen before any time waits; the GGA that follows carries no time (a receiver
+    # without a fix leaves it empty): nothing names their second, so they do not pair; the VTG
+    # after that GGA closes it, the appendix's order
+    nofix_gga = s("GPGGA,,,,,,0,00,,,M,,M,,")
+    data = vtg(1.0) + nofix_gga + vtg(2.0)
+    fixes, pairer = fixes_of(data)
+    assert len(fixes) == 1 and fixes[0].fix_type == 1 and pairer.counters["unpaired_vtg"] == 1
+
+
 def test_a_stream_of_gga_and_vtg_alone_is_read_in_the_appendix_order():
     # nothing but GGA and VTG carries no evidence of which VTG goes with which GGA: the pairer
     # reads GGA then VTG, as the Lassen SQ sends them and the appendix decodes them
@@ -164,8 +174,9 @@ class _FakeReader:
 def test_the_input_counts_unused_sentences_apart_and_says_when_no_fix_comes():
     from protocol.serial_link import SerialLinkError
 
-    # wall clock (only for the hint): first bytes at 0 s, then 1 s, then past NO_FIX_HINT_S
-    clock = iter([0.0, 1.0, NO_FIX_HINT_S - 0.1, NO_FIX_HINT_S + 0.1, NO_FIX_HINT_S + 0.2])
+    # wall clock (only for the hint; read once a poll): first bytes at 0 s, then 4.9 s, then past
+    # NO_FIX_HINT_S
+    clock = iter([0.0, NO_FIX_HINT_S - 0.1, NO_FIX_HINT_S + 0.1])
     said = []
     gsv = s("GPGSV,1,1,01,10,45,180,40")
     inp = NmeaGpsInput("fake", reader=_FakeReader([gsv + gga(1), gsv, gsv, SerialLinkError("/dev/x: hang-up")]),
@@ -177,6 +188,15 @@ def test_the_input_counts_unused_sentences_apart_and_says_when_no_fix_comes():
     # the line goes away: no exception, the input says so once and gives no more fixes
     assert inp.poll(0.012) is None and inp.lost == "/dev/x: hang-up" and inp.lost_at_s == 0.012
     assert inp.poll(0.016) is None and len(said) == 2 and "lost at 0.012 s" in said[1]
+    assert inp.advice() == "" or "a fix needs" in inp.advice()
+    # a silent line: said once after NO_FIX_HINT_S from the first poll, and in the advice
+    said.clear()
+    quiet = NmeaGpsInput("/dev/quiet", reader=_FakeReader([]), warn=said.append,
+                         clock=iter([0.0, 2.0, NO_FIX_HINT_S, NO_FIX_HINT_S + 1]).__next__)
+    for k in range(4):
+        assert quiet.poll(k * 0.004) is None
+    assert len(said) == 1 and "no byte on /dev/quiet in 5 s" in said[0]
+    assert quiet.advice() == "no byte received on /dev/quiet"
 
 
 def test_a_hang_up_on_a_real_pty_ends_the_gps_not_the_estimator():
@@ -222,10 +242,14 @@ def test_a_real_receivers_capture_flies_through_the_estimators_serial_path(tmp_p
         dev = nmea.stdout.readline().strip()
         assert dev.startswith("/dev/"), nmea.stderr.read()
         port = free_udp_port()
+        # the simulator first: it resends its first frame until the estimator answers, so its
+        # frames (and with them the estimator's reads of the pty) flow from the moment the
+        # estimator opens the device, which is when the replay starts sending
+        sim = subprocess.Popen([sys.executable, "-m", "quadsitl.cli", "sim", "--scenario", "hover", "--duration",
+                                "6", "--speed", "1", "--estimator", f"udp:127.0.0.1:{port}", "--wait", "60",
+                                "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         est = start_estimator(port, "dcm", "kalman", "auto", False, extra=("--gps-serial", dev, "--baud", "115200"))
-        subprocess.run([sys.executable, "-m", "quadsitl.cli", "sim", "--scenario", "hover", "--duration", "6",
-                        "--speed", "1", "--estimator", f"udp:127.0.0.1:{port}", "--quiet"], check=True,
-                       capture_output=True, timeout=120)
+        assert sim.wait(timeout=120) == 0, sim.stderr.read()
         assert nmea.wait(timeout=30) == 0
     finally:
         stop_process(nmea)
@@ -263,3 +287,43 @@ def test_nmea_replay_sends_the_capture_as_it_is_and_refuses_what_is_not_one(tmp_
     r = subprocess.run([sys.executable, "-m", "quadsitl.cli", "nmea", "--port", "pty", "--replay", str(junk)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "no NMEA sentence in the file" in r.stderr
+
+
+def test_an_unplugged_usb_receiver_ends_the_gps_not_the_estimator(tmp_path):
+    # pyserial's in_waiting is an ioctl (TIOCINQ): on a USB device that went away it raises a
+    # bare OSError (EIO), before pyserial's read could wrap it as a SerialException. Opened
+    # through pyserial (a path that is not /dev/pts/*: a link to a pty), then the device
+    # "unplugged": its in_waiting raising EIO as the kernel does
+    import errno
+    import os
+
+    from protocol.serial_link import NmeaReader, SerialLinkError
+
+    master, slave = os.openpty()
+    link = tmp_path / "ttyUSB0"
+    link.symlink_to(os.ttyname(slave))
+    try:
+        reader = NmeaReader(str(link), 4800)
+        assert reader._ser is not None  # the pyserial path
+
+        class Unplugged:
+            @property
+            def in_waiting(self):
+                raise OSError(errno.EIO, "Input/output error")
+
+            def read(self, n):  # not reached: in_waiting raises first
+                return b""
+
+            def close(self):
+                pass
+
+        reader._ser.close()
+        reader._ser = Unplugged()
+        with pytest.raises(SerialLinkError, match="device gone"):
+            reader.read_available()
+        said = []
+        inp = NmeaGpsInput(str(link), reader=reader, warn=said.append)
+        assert inp.poll(1.0) is None and inp.lost is not None and "lost at 1.000 s" in said[0]
+    finally:
+        os.close(master)
+        os.close(slave)

@@ -253,7 +253,7 @@ def test_a_log_shorter_than_four_default_skips_is_scored_from_a_quarter_of_it():
     with pytest.raises(NothingToScore, match=r"spans 2\d\.\d s .*--skip 25 s.*give --skip below"):
         replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)), skip_s=25.0)
     early = replay(_real("dronekit_la_fs-batt.tlog"), CoreConfig(attitude=("dcm",)), until_s=4.0)
-    assert early.skip_s == 0.0 and "--until 4 s ends before a quarter" in early.notes[0]
+    assert early.skip_s == 0.0 and "--until 4 s ends before the default --skip (5.3 s" in early.notes[0]
 
 
 def test_board_trim_on_both_axes_ardusub():
@@ -336,13 +336,18 @@ def test_a_recorded_mission_start_is_where_replay_scores_from(tmp_path):
 def test_the_scoring_window_is_refused_only_when_it_holds_no_sample():
     from quadsitl.replay import NothingToScore, _check_window
 
-    _check_window(0.0, 0.0, None, False)  # one frame at t = 0 is scored by a 0 s skip
-    _check_window(20.0, 20.0, None, False)  # the last frame lies on the skip
-    _check_window(20.0, 5.0, 5.0, False)
+    _check_window(0.0, 0.0, None)  # one frame at t = 0 is scored by a 0 s skip
+    _check_window(20.0, 20.0, None)  # the last frame lies on the skip
+    _check_window(20.0, 5.0, 5.0)
     with pytest.raises(NothingToScore, match="spans 20.0 s"):
-        _check_window(20.0, 20.5, None, False)
-    with pytest.raises(NothingToScore, match="--until 20 s ends before the default --skip 30 s"):
-        _check_window(100.0, 30.0, 20.0, True)
+        _check_window(20.0, 20.5, None)
+    with pytest.raises(NothingToScore, match="--until 20 s ends before --skip 30 s"):
+        _check_window(100.0, 30.0, 20.0)
+    # the real-log default adapts instead, long log or short (until session 12 a 121 s log with
+    # --until 20 was refused while a 119 s one was scored from 0): log171 (242 s), --until 20
+    res = replay(_real("dronekit_la_log171.bin"), CoreConfig(attitude=("dcm",)), until_s=20.0, autopilot_dcm=False)
+    assert res.skip_s == 0.0 and res.compared_samples > 0
+    assert res.notes[0].startswith("--until 20 s ends before the default --skip (30 s")
 
 
 def test_a_replay_says_when_restarts_or_a_flip_dominate_its_scores():

@@ -293,8 +293,8 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
         msg += f", {gps_in.fixes} NMEA fixes, NMEA errors {dict(gps_in.errors) or 'none'}"
         if gps_in.ignored:
             msg += ", sentences not used " + ", ".join(f"{k} {v}" for k, v in gps_in.ignored.most_common())
-        if gps_in.fixes == 0:
-            msg += f" ({gps_in.seen()})"
+        if gps_in.advice():
+            msg += f" ({gps_in.advice()})"
         if gps_in.lost is not None:
             msg += f", GPS line lost at {gps_in.lost_at_s:.3f} s ({gps_in.lost})"
     if face is not None:

@@ -78,7 +78,8 @@ def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, 
         from protocol.nmea import capture_seconds
         from quadsitl.commands.estimate import _given
 
-        cycles = capture_seconds(open(replay_path, "rb").read())
+        with open(replay_path, "rb") as f:
+            cycles = capture_seconds(f.read())
         if not any(data.lstrip().startswith(b"$") or b"\n$" in data for _, data in cycles):
             click.echo(f"quadsitl nmea: --replay {replay_path}: no NMEA sentence in the file (a line beginning "
                        "with $)", err=True)
@@ -150,7 +151,7 @@ def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, 
 
 MAX_CYCLE_GAP_S = 5.0
 """A capture's cycles more than this far apart in fix time (or out of order: a receiver's clock
-jump, midnight) are sent 1 s apart instead."""
+jump) are sent 1 s apart instead; a time of day that wraps at midnight keeps its own step."""
 
 
 def _send_capture(out, cycles, speed, wall0, log) -> None:
@@ -159,8 +160,8 @@ def _send_capture(out, cycles, speed, wall0, log) -> None:
     due, prev = 0.0, None
     for k, (t, data) in enumerate(cycles):
         if k:
-            ok = prev is not None and t is not None and 0.0 < t - prev <= MAX_CYCLE_GAP_S
-            due += (t - prev) if ok else 1.0
+            gap = (t - prev) % 86400.0 if prev is not None and t is not None else None  # across midnight too
+            due += gap if gap is not None and 0.0 < gap <= MAX_CYCLE_GAP_S else 1.0
         prev = t
         if speed is not None:
             lag = due / speed - (time.monotonic() - wall0)

@@ -160,7 +160,7 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
     click.echo(f"{res.path}: {res.kind}{' (' + res.vehicle + ')' if res.vehicle else ''}")
     click.echo(f"  packets read {st['packets']}, skipped {st['skipped_packets']} ({st['skipped_bytes']} bytes, "
                f"{st['resyncs']} resyncs), duplicate frames {st['duplicate_frames']}"
-               + (f"; the file ends inside a message ({st['truncated_tail_bytes']} bytes of it, dropped)"
+               + (f"; its last {st['truncated_tail_bytes']} bytes form no whole message (a cut file), dropped"
                   if st.get("truncated_tail_bytes") else ""))
     click.echo(f"  frames {res.frames}, {res.duration_s:.1f} s; scored {res.compared_samples} after {res.skip_s:g} s"
                + (f" up to {res.until_s:g} s" if res.until_s is not None else "")

@@ -21,8 +21,9 @@ from protocol.nmea import GgaVtgPairer, NmeaError, NmeaParser, UnknownSentence
 from protocol.serial_link import NmeaReader, SerialLinkError
 
 NO_FIX_HINT_S = 5.0
-"""Wall-clock seconds of NMEA bytes without a single GGA + VTG pair after which the input says
-so once (a receiver sends a pair every second): what it saw instead, and what it needs."""
+"""Wall-clock seconds of NMEA bytes without a single GGA + VTG pair (or of silence from the
+first poll) after which the input says so once (a receiver sends a pair every second): what it
+saw instead, and what it needs."""
 
 
 def _stderr(text: str) -> None:
@@ -37,11 +38,13 @@ class NmeaGpsInput:
         self.pairer = GgaVtgPairer()
         self.errors: Counter[str] = Counter()
         self.ignored: Counter[str] = Counter()  # well-formed sentences the pairer does not use, by type
-        self.fixes = 0
+        self.fixes = 0  # GGA + VTG pairs, with a position fix or not (a receiver's no-fix seconds count)
+        self.bytes = 0
         self.lost: str | None = None  # why the line went away; None while it works
         self.lost_at_s: float | None = None  # the frame time it went away at
         self._warn = warn
         self._clock = clock
+        self._first_poll_at: float | None = None
         self._first_bytes_at: float | None = None
         self._hinted = False
 
@@ -52,14 +55,18 @@ class NmeaGpsInput:
             return None
         try:
             data = self.reader.read_available()
-        except SerialLinkError as exc:
+        except (SerialLinkError, OSError) as exc:
             self.lost, self.lost_at_s = str(exc), t_s
             self._warn(f"GPS serial line lost at {t_s:.3f} s: {exc}; the estimator goes on without GPS")
             return None
         fix = None
+        now = self._clock() if not self._hinted and self.fixes == 0 else 0.0
+        if self._first_poll_at is None:
+            self._first_poll_at = now
         if data:
+            self.bytes += len(data)
             if self._first_bytes_at is None:
-                self._first_bytes_at = self._clock()
+                self._first_bytes_at = now
             for item in self.parser.feed(data):
                 if isinstance(item, UnknownSentence):
                     address = item.raw[1:].split(b",")[0].split(b"*")[0].decode("ascii", "replace")
@@ -70,25 +77,36 @@ class NmeaGpsInput:
                 if got is not None:
                     fix = got
                     self.fixes += 1
-        if not self._hinted and self.fixes == 0 and self._first_bytes_at is not None \
-                and self._clock() - self._first_bytes_at >= NO_FIX_HINT_S:
-            self._hinted = True
-            self._warn(f"GPS serial: {NO_FIX_HINT_S:g} s of NMEA on {self.path} and no fix yet: " + self.seen())
+        if not self._hinted and self.fixes == 0:
+            if self._first_bytes_at is not None and now - self._first_bytes_at >= NO_FIX_HINT_S:
+                self._hinted = True
+                self._warn(f"GPS serial: {NO_FIX_HINT_S:g} s of NMEA on {self.path} and no fix yet: " + self.seen())
+            elif self._first_bytes_at is None and now - self._first_poll_at >= NO_FIX_HINT_S:
+                self._hinted = True
+                self._warn(f"GPS serial: no byte on {self.path} in {NO_FIX_HINT_S:g} s (is the receiver connected, "
+                           f"and sending at this baud rate?)")
         return fix
 
     def seen(self) -> str:
         """What the line has carried, for a person: GGA and VTG counts, the errors and the
-        sentence types not used."""
+        sentence types not used, then :meth:`advice`."""
         c = self.parser.counters
         text = f"GGA {c['GgaSentence']}, VTG {c['VtgSentence']}"
         if self.errors:
             text += f", errors {dict(self.errors)}"
         if self.ignored:
             text += ", not used " + ", ".join(f"{k} {v}" for k, v in self.ignored.most_common())
-        if self.fixes == 0:
-            text += ("; a fix needs a GGA and a VTG of the same second (a VTG before its GGA only when an "
-                     "RMC, GLL or GNS of that second comes before it)")
-        return text
+        advice = self.advice()
+        return text + (f"; {advice}" if advice else "")
+
+    def advice(self) -> str:
+        """Why no fix came, when none did ("" otherwise)."""
+        if self.fixes:
+            return ""
+        if self.bytes == 0:
+            return f"no byte received on {self.path}"
+        return ("a fix needs a GGA and a VTG of the same second (a VTG before its GGA only when an RMC, GLL "
+                "or GNS of that second comes before it)")
 
     def close(self) -> None:
         self.reader.close()
