@@ -16,6 +16,7 @@ docs/nmea.md.
 
 from __future__ import annotations
 
+import datetime
 import math
 import re
 from collections import Counter
@@ -167,12 +168,15 @@ class NmeaConfig:
     ``geoid_sep_m``: geoid separation written in GGA field 11 (m, geoid above ellipsoid);
     GpsFix ``alt_m`` is MSL, so this does not change the altitude field.  Default 0 (the
     simulated world has no ellipsoid); ``declination_deg``: east-positive magnetic declination
-    used for the VTG magnetic course, or ``None`` to leave that field empty (the Lassen SQ
-    default)."""
+    used for the VTG magnetic course (and RMC's magnetic variation), or ``None`` to leave that
+    field empty (the Lassen SQ default); ``rmc_date``: a ``datetime.date`` to also send an RMC
+    (first in each second) dated from it, for consumers that need the date (gpsd), or ``None``:
+    GGA and VTG only, as the Lassen SQ could be set to send."""
 
     geoid_sep_m: float = 0.0
     declination_deg: float | None = None
     talker: str = "GP"
+    rmc_date: datetime.date | None = None
 
     def __post_init__(self):
         lo, hi = GEOID_SEP_RANGE_M
@@ -182,6 +186,8 @@ class NmeaConfig:
             raise ValueError(
                 f"declination_deg: expected None or -180..180 deg, got {self.declination_deg!r}"
             )
+        if self.rmc_date is not None and not isinstance(self.rmc_date, datetime.date):
+            raise ValueError(f"rmc_date: expected None or a datetime.date, got {self.rmc_date!r}")
         if self.talker not in ACCEPTED_TALKERS:
             raise ValueError(
                 f"talker: expected one of {sorted(ACCEPTED_TALKERS)}, got {self.talker!r}"
@@ -280,9 +286,34 @@ def render_vtg(fix: GpsFix, config: NmeaConfig = DEFAULT_CONFIG) -> bytes:
     )
 
 
-def render_second(fix: GpsFix, config: NmeaConfig = DEFAULT_CONFIG) -> bytes:
-    """One receiver second as the Lassen SQ sends it: GGA then VTG."""
-    return render_gga(fix, config) + render_vtg(fix, config)
+def render_rmc(fix: GpsFix, date: datetime.date, config: NmeaConfig = DEFAULT_CONFIG) -> bytes:
+    """``$GPRMC,hhmmss.ss,A,ddmm.mmmm,N,dddmm.mmmm,E,s.ss,ccc.c,ddmmyy,[v.v,E],A*hh`` (NMEA 2.3:
+    time, status, position, speed in knots, true course, date, magnetic variation, mode).
+
+    No fix: status V, mode N, position, speed and course empty, time and date kept. The
+    variation is ``config.declination_deg`` (empty when None)."""
+    t = _fmt_time(fix.utc_s)
+    d = f"{date.day:02d}{date.month:02d}{date.year % 100:02d}"
+    var = ","
+    if config.declination_deg is not None:
+        var = f"{abs(config.declination_deg):.1f},{'E' if config.declination_deg >= 0 else 'W'}"
+    if fix.fix_type < 2:
+        return _frame(f"{config.talker}RMC,{t},V,,,,,,,{d},{var},N")
+    lat, ns = _fmt_angle(fix.lat_deg, 2, 90.0, "NS", "lat_deg")
+    lon, ew = _fmt_angle(fix.lon_deg, 3, 180.0, "EW", "lon_deg")
+    speed = fix.ground_speed
+    if not (math.isfinite(speed) and speed <= RENDER_SPEED_MAX_MPS):
+        raise ValueError(f"v_n: expected ground speed <= {RENDER_SPEED_MAX_MPS} m/s, got {speed!r}")
+    course = _fmt_course(math.degrees(fix.course_rad))
+    return _frame(f"{config.talker}RMC,{t},A,{lat},{ns},{lon},{ew},{speed / KNOT_MPS:.2f},{course},{d},{var},A")
+
+
+def render_second(fix: GpsFix, config: NmeaConfig = DEFAULT_CONFIG, date: datetime.date | None = None) -> bytes:
+    """One receiver second as the Lassen SQ sends it: GGA then VTG; with ``date`` (or, without
+    it, ``config.rmc_date``) an RMC of that date first."""
+    date = date if date is not None else config.rmc_date
+    head = render_rmc(fix, date, config) if date is not None else b""
+    return head + render_gga(fix, config) + render_vtg(fix, config)
 
 
 # --- field parsing -----------------------------------------------------------------------

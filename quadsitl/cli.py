@@ -214,6 +214,28 @@ def main(ctx):
         click.echo(ctx.get_help())
 
 
+def nmea_rmc_options(f):
+    """``--rmc`` / ``--date``: an RMC in each NMEA second (beyond the Lassen SQ), for consumers
+    that need the date; returns the decorated command."""
+    f = click.option("--date", "rmc_date", type=click.DateTime(formats=["%Y-%m-%d"]), default="2026-06-01",
+                     show_default=True,
+                     help="UTC date of the first fix in the RMC sentences (with --rmc); the simulated UTC "
+                          "day starts at the GPS's utc_start_s (10:00:00) and rolls over at midnight. A "
+                          "date older than the consumer may be moved on: gpsd 3.22 adds 1024 weeks to one "
+                          "before its release (a GPS week-rollover guess), so 2014 reads as 2034.")(f)
+    return click.option("--rmc", is_flag=True,
+                        help="Also send $GPRMC (time, date, speed, course) first in each second: not what the "
+                             "Lassen SQ could be set to send, but what gpsd needs to report time, speed and "
+                             "track (it does not trust a GGA time without a date). About 72 B more a second.")(f)
+
+
+def nmea_config(rmc: bool, rmc_date) -> "object":
+    """The NmeaConfig the --rmc / --date options ask for."""
+    from protocol.nmea import NmeaConfig
+
+    return NmeaConfig(rmc_date=rmc_date.date() if rmc else None)
+
+
 @main.command()
 @click.option("--scenario", "scenario_name", default="thesis", show_default=True, help=SCENARIO_HELP)
 @click.option(
@@ -245,10 +267,11 @@ def main(ctx):
 @click.option("--baud", type=int, default=4800, show_default=True,
               help="NMEA line rate, baud (8N1 = 10 bits a byte: 4800 baud carries 480 bytes/s; a Lassen "
                    "second of GGA+VTG is about 110 bytes). Paced to the line at --speed 1.")
+@nmea_rmc_options
 @click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
 @click.option("--quiet", is_flag=True, help="No progress line on stderr.")
 def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_source, duration, seed,
-        tlog_path, nmea_spec, baud, as_json, quiet):
+        tlog_path, nmea_spec, baud, rmc, rmc_date, as_json, quiet):
     """Run the quadrotor simulator and stream its sensors over MAVLink.
 
     Frame k (default 250 Hz) is one UDP datagram: HIL_SENSOR, HIL_GPS when the GPS has a new
@@ -261,8 +284,10 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
     sc = _load_scenario(scenario_name, duration, seed)
     check_output_file(tlog_path, "--tlog", "sim")
     ctx = click.get_current_context()
-    if not nmea_spec and ctx.get_parameter_source("baud") == click.core.ParameterSource.COMMANDLINE:
-        click.echo("quadsitl sim: ignored: --baud (it is the rate of --nmea, not given)", err=True)
+    for opt in ("baud", "rmc", "rmc_date"):
+        if not nmea_spec and ctx.get_parameter_source(opt) == click.core.ParameterSource.COMMANDLINE:
+            name = {"rmc_date": "date"}.get(opt, opt)
+            click.echo(f"quadsitl sim: ignored: --{name} (it belongs to --nmea, not given)", err=True)
     if no_lockstep and speed is None and estimator != "none":
         # measured: an estimator on loopback took 2520 of 5000 frames sent this way
         click.echo("quadsitl sim: note: --no-lockstep at --speed max sends the frames as fast as the physics runs; "
@@ -286,7 +311,7 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
         from quadsitl.nodes.nmea_out import NmeaBudgetError, attach_nmea
 
         try:
-            nmea, device = attach_nmea(nmea_spec, baud, paced=speed is not None)
+            nmea, device = attach_nmea(nmea_spec, baud, paced=speed is not None, config=nmea_config(rmc, rmc_date))
         except (SerialLinkError, NmeaBudgetError, ValueError) as exc:
             click.echo(f"quadsitl sim: --nmea: {exc}", err=True)
             sys.exit(2)

@@ -81,16 +81,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.skipif(not (shutil.which("gpsd") and shutil.which("gpspipe")),
-                    reason="gpsd / gpspipe not installed (Debian packages gpsd, gpsd-clients)")
-def test_gpsd_reports_our_fixes(tmp_path):
-    duration_s = 10.0
+NEEDS_GPSD = pytest.mark.skipif(not (shutil.which("gpsd") and shutil.which("gpspipe")),
+                                reason="gpsd / gpspipe not installed (Debian packages gpsd, gpsd-clients)")
+
+
+def gpsd_reports(tmp_path, duration_s: float, extra=()):
+    """Run `quadsitl nmea` in real time on a pty read by gpsd; return gpsd's JSON reports (from
+    gpspipe) and the bytes sent."""
     log = tmp_path / "sent.nmea"
     port = free_port()
     procs = []
     try:
         # real time: bytes paced at 4800 baud; the first fix waits until gpsd opens the pty
-        nm, path = start(["--duration", str(duration_s), "--wait-consumer", "15", "--log", str(log)])
+        nm, path = start(["--duration", str(duration_s), "--wait-consumer", "15", "--log", str(log), *extra])
         procs.append(nm)
         # -N foreground, -n open the device now (without it gpsd 3.22 listed no device here),
         # -b read-only (never reconfigure the "receiver"), -s 4800 fixed speed; run as root,
@@ -113,11 +116,18 @@ def test_gpsd_reports_our_fixes(tmp_path):
     finally:
         for p in procs:
             stop(p)
-    reports = [json.loads(line) for line in pipe.stdout.splitlines() if line.startswith("{")]
+    return [json.loads(line) for line in pipe.stdout.splitlines() if line.startswith("{")], log.read_bytes()
+
+
+@NEEDS_GPSD
+def test_gpsd_reports_our_fixes(tmp_path):
+    duration_s = 10.0
+    reports, sent_bytes = gpsd_reports(tmp_path, duration_s)
+
     tpv = [r for r in reports if r.get("class") == "TPV" and r.get("mode", 0) >= 2]
-    sent = [i for i in NmeaParser().feed(log.read_bytes()) if isinstance(i, GgaSentence)]
+    sent = [i for i in NmeaParser().feed(sent_bytes) if isinstance(i, GgaSentence)]
     assert len(sent) == int(duration_s)
-    assert log.read_bytes() == expected_bytes(duration_s)
+    assert sent_bytes == expected_bytes(duration_s)
     # gpspipe connects about a second after gpsd opened the device and started the line;
     # gpsd does not replay what it reported before: 3 s of slack
     assert len(tpv) >= len(sent) - 3, reports
@@ -138,3 +148,38 @@ def test_gpsd_reports_our_fixes(tmp_path):
     if release == "3.22":  # the version this was recorded with; others may guess differently
         for r in tpv:
             assert "time" not in r and "speed" not in r and "track" not in r, r
+
+
+@NEEDS_GPSD
+def test_with_rmc_gpsd_reports_time_speed_and_track(tmp_path):
+    # `--rmc` (beyond the Lassen SQ) puts the date on the line: gpsd then gives each TPV its
+    # time (the RMC's date and the second's UTC), and speed and track. Each must equal what we
+    # sent for that second: time exactly (gpsd prints to the millisecond, we send 0.01 s of a
+    # whole second), speed to gpsd's 3 decimals of m/s and our 0.01 kn (0.0026 m/s), track to
+    # gpsd's 4 decimals and our 0.1 deg (at 0.05 m/s or more, where the course means something)
+    import datetime
+
+    from protocol.nmea import KNOT_MPS
+
+    duration_s = 8.0
+    # the default date (2026-06-01): gpsd 3.22 moves a date before its own release 1024 weeks
+    # on (a GPS week-rollover guess), so a thesis-era 2014 date would come out in 2034
+    reports, sent_bytes = gpsd_reports(tmp_path, duration_s, ["--rmc"])
+    items = NmeaParser().feed(sent_bytes)
+    rmc = [i for i in items if type(i).__name__ == "UnknownSentence" and i.raw.startswith(b"$GPRMC")]
+    gga = [i for i in items if isinstance(i, GgaSentence)]
+    vtg = [i for i in items if isinstance(i, VtgSentence)]
+    assert len(rmc) == len(gga) == len(vtg) == int(duration_s)
+    tpv = [r for r in reports if r.get("class") == "TPV" and r.get("mode", 0) >= 2]
+    assert len(tpv) >= len(gga) - 3, reports  # gpspipe connects ~1 s late (as above)
+    by_second = {round(g.utc_s): (g, v) for g, v in zip(gga, vtg)}
+    day = datetime.datetime(2026, 6, 1, tzinfo=datetime.timezone.utc)
+    for r in tpv:
+        assert "time" in r and "speed" in r, r
+        t = datetime.datetime.strptime(r["time"], "%Y-%m-%dT%H:%M:%S.%f%z")
+        g, v = by_second[round((t - day).total_seconds())]  # a second we sent, on our date
+        assert abs((t - day).total_seconds() - g.utc_s) < 1e-3
+        assert abs(r["lat"] - g.lat_deg) < 1e-8 and abs(r["lon"] - g.lon_deg) < 1e-8
+        assert abs(r["speed"] - v.speed_mps) <= 0.0005 + 0.005 * KNOT_MPS + 1e-9
+        if v.speed_mps >= 0.05:
+            assert "track" in r and abs((r["track"] - v.course_true_deg + 180) % 360 - 180) <= 0.05 + 5e-5

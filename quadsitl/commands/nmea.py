@@ -8,7 +8,7 @@ import time
 
 import click
 
-from quadsitl.cli import DURATION, SEED, Finite, _load_scenario, check_output_file
+from quadsitl.cli import DURATION, SEED, Finite, _load_scenario, check_output_file, nmea_config, nmea_rmc_options
 
 HELP = """Send the simulator's GPS as a Trimble Lassen SQ does: $GPGGA then $GPVTG once a second,
 8N1, on a pseudo-terminal or a serial port, for any NMEA consumer (gpsd, an autopilot, a logger).
@@ -24,6 +24,10 @@ Byte budget: a second with a fix takes 107-118 bytes (109 in the thesis scenario
 with a magnetic course and a 3-digit geoid), 64 without a fix. 8N1 spends 10 bits a byte, so
 4800 baud carries 480 B/s: the pair fills 22-25 % of each second (0.22-0.25 s of line time).
 Below 1200 baud a worst-case second no longer fits and the command refuses to start. Ctrl-C (or SIGTERM) stops cleanly and prints a summary on stderr.
+
+--rmc adds an RMC first in each second (time, date, speed, course: 191 B a second with GGA+VTG,
+2400 baud at least), which the Lassen SQ did not send but gpsd needs to report time and
+velocity.
 
 --replay FILE sends a recorded receiver's output instead (for example gpsd's regression
 captures): the file's bytes as they are, cut into the receiver's output cycles at each new fix
@@ -68,7 +72,8 @@ def _speed(ctx, param, value):
               help="Also write every byte sent to this file.")
 @click.option("--replay", "replay_path", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Send this recorded NMEA capture instead of the simulator's GPS (see above).")
-def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, log_path, replay_path):
+@nmea_rmc_options
+def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, log_path, replay_path, rmc, rmc_date):
     from protocol.serial_link import SerialLinkError
     from quadsitl.nodes.nmea_out import attach_nmea
     from sitl.simulation import Simulation
@@ -85,7 +90,7 @@ def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, 
                        "with $)", err=True)
             sys.exit(2)
         unused = [opt for opt, name in (("--scenario", "scenario_name"), ("--duration", "duration"),
-                                        ("--seed", "seed")) if _given(name)]
+                                        ("--seed", "seed"), ("--rmc", "rmc"), ("--date", "rmc_date")) if _given(name)]
         if unused:
             click.echo(f"quadsitl nmea: {', '.join(unused)}: ignored with --replay (the capture is sent as it is)",
                        err=True)
@@ -94,7 +99,7 @@ def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, 
     check_output_file(log_path, "--log", "nmea")
     log = open(log_path, "wb") if log_path else None
     try:
-        out, device = attach_nmea(port, baud, paced=speed is not None, log=log)
+        out, device = attach_nmea(port, baud, paced=speed is not None, log=log, config=nmea_config(rmc, rmc_date))
     except SerialLinkError as exc:
         click.echo(f"quadsitl nmea: {exc}", err=True)
         sys.exit(2)

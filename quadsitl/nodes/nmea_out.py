@@ -6,13 +6,14 @@ Byte budget and pacing: docs/nmea_serial.md.
 
 from __future__ import annotations
 
+import datetime
 import math
 import warnings
 from collections import Counter
 
 import numpy as np
 
-from protocol.nmea import DEFAULT_CONFIG, NmeaConfig, render_second
+from protocol.nmea import DEFAULT_CONFIG, SECONDS_PER_DAY, NmeaConfig, render_second
 from protocol.serial_link import BITS_PER_BYTE_8N1, NmeaLine, SerialLinkError, check_baud, open_nmea_port
 from quadsitl.samples import GpsFix
 
@@ -30,7 +31,8 @@ class NmeaBudgetError(SerialLinkError):
 
 def worst_case_second_bytes(config: NmeaConfig = DEFAULT_CONFIG) -> int:
     """Bytes of the longest GGA + VTG second ``config`` can render (126 with a declination
-    and geoid -200.0 m; 118 with the defaults: no magnetic course, geoid 0.0)."""
+    and geoid -200.0 m; 118 with the defaults: no magnetic course, geoid 0.0), with the RMC
+    when ``config.rmc_date`` is set."""
     return len(render_second(_WORST_FIX, config))
 
 
@@ -43,7 +45,8 @@ def check_budget(baud: int, config: NmeaConfig = DEFAULT_CONFIG, rate_hz: float 
     if need > have:
         lowest = need * BITS_PER_BYTE_8N1
         raise NmeaBudgetError(
-            f"--baud {baud}: 8N1 carries {have:.0f} B/s but a second of GGA+VTG at {rate_hz:g} Hz "
+            f"--baud {baud}: 8N1 carries {have:.0f} B/s but a second of {'RMC+' if config.rmc_date else ''}GGA+VTG "
+            f"at {rate_hz:g} Hz "
             f"takes up to {need:.0f} B (line time {need / have:.2f} s per second); the line "
             f"would fall behind and whole seconds would be dropped: use a baud of at least "
             f"{lowest:.0f} (4800 is the Lassen SQ's)")
@@ -64,10 +67,18 @@ class NmeaOutput:
         self.counters: Counter[str] = Counter()
         self._log = log  # a binary file: every byte written, for comparison with a consumer
         self._last_t_s: float | None = None
+        self._last_utc_s: float | None = None
+        self._days = 0  # midnights passed since the first fix (RMC's date)
         self._byte_s = BITS_PER_BYTE_8N1 / line.baud
 
     def on_gps(self, fix: GpsFix) -> bytes:
-        data = render_second(fix, self.config)
+        date = None
+        if self.config.rmc_date is not None:
+            if self._last_utc_s is not None and fix.utc_s < self._last_utc_s - SECONDS_PER_DAY / 2:
+                self._days += 1  # the time of day wrapped: past midnight
+            self._last_utc_s = fix.utc_s
+            date = self.config.rmc_date + datetime.timedelta(days=self._days)
+        data = render_second(fix, self.config, date)
         if self._last_t_s is not None:
             dt = fix.t_s - self._last_t_s
             if len(data) * self._byte_s > dt:
