@@ -171,7 +171,7 @@ class NmeaConfig:
     used for the VTG magnetic course (and RMC's magnetic variation), or ``None`` to leave that
     field empty (the Lassen SQ default); ``rmc_date``: a ``datetime.date`` to also send an RMC
     (first in each second) dated from it, for consumers that need the date (gpsd), or ``None``:
-    GGA and VTG only, as the Lassen SQ could be set to send."""
+    GGA and VTG only, the Lassen SQ's default output that the thesis used."""
 
     geoid_sep_m: float = 0.0
     declination_deg: float | None = None

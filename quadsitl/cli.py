@@ -220,19 +220,35 @@ def nmea_rmc_options(f):
     f = click.option("--date", "rmc_date", type=click.DateTime(formats=["%Y-%m-%d"]), default="2026-06-01",
                      show_default=True,
                      help="UTC date of the first fix in the RMC sentences (with --rmc); the simulated UTC "
-                          "day starts at the GPS's utc_start_s (10:00:00) and rolls over at midnight. A "
-                          "date older than the consumer may be moved on: gpsd 3.22 adds 1024 weeks to one "
-                          "before its release (a GPS week-rollover guess), so 2014 reads as 2034.")(f)
+                          "time of day starts at the GPS's utc_start_s (10:00:00) and the date rolls over at "
+                          "midnight. Keep it within 2017-2068: RMC's year has two digits (pynmea2 reads 69 as "
+                          "1969) and gpsd 3.22 moves a date before 2017 on by 1024 weeks (a GPS week-rollover "
+                          "guess: 2014 reads as 2034).")(f)
     return click.option("--rmc", is_flag=True,
-                        help="Also send $GPRMC (time, date, speed, course) first in each second: not what the "
-                             "Lassen SQ could be set to send, but what gpsd needs to report time, speed and "
-                             "track (it does not trust a GGA time without a date). About 72 B more a second.")(f)
+                        help="Also send $GPRMC (time, date, speed, course) first in each second: not the "
+                             "Lassen SQ's default output (GGA + VTG, what the thesis used), but what gpsd needs "
+                             "to report time, speed and track (it does not trust a GGA time without a date). "
+                             "At most 73 B more a second.")(f)
 
 
-def nmea_config(rmc: bool, rmc_date) -> "object":
-    """The NmeaConfig the --rmc / --date options ask for."""
+RMC_DATE_YEARS = (2017, 2068)
+"""Dates an RMC reader takes as sent: the two-digit year pivots at 69 (pynmea2), and gpsd 3.22
+moves a date before 2017 on by 1024 weeks (measured, session 12)."""
+
+
+def nmea_config(rmc: bool, rmc_date, command: str) -> "object":
+    """The NmeaConfig the --rmc / --date options ask for; says on stderr when --date is given
+    without --rmc (it does nothing then) or lies where readers misread it."""
     from protocol.nmea import NmeaConfig
 
+    ctx = click.get_current_context(silent=True)
+    given = ctx is not None and ctx.get_parameter_source("rmc_date") == click.core.ParameterSource.COMMANDLINE
+    if given and not rmc:
+        click.echo(f"quadsitl {command}: ignored: --date (it dates the RMC sentences of --rmc, not given)", err=True)
+    if rmc and not RMC_DATE_YEARS[0] <= rmc_date.year <= RMC_DATE_YEARS[1]:
+        click.echo(f"quadsitl {command}: warning: --date {rmc_date.date()}: readers misread RMC dates outside "
+                   f"{RMC_DATE_YEARS[0]}-{RMC_DATE_YEARS[1]} (two-digit year; gpsd moves dates before 2017 on by "
+                   "1024 weeks)", err=True)
     return NmeaConfig(rmc_date=rmc_date.date() if rmc else None)
 
 
@@ -311,7 +327,8 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
         from quadsitl.nodes.nmea_out import NmeaBudgetError, attach_nmea
 
         try:
-            nmea, device = attach_nmea(nmea_spec, baud, paced=speed is not None, config=nmea_config(rmc, rmc_date))
+            nmea, device = attach_nmea(nmea_spec, baud, paced=speed is not None,
+                                       config=nmea_config(rmc, rmc_date, "sim"))
         except (SerialLinkError, NmeaBudgetError, ValueError) as exc:
             click.echo(f"quadsitl sim: --nmea: {exc}", err=True)
             sys.exit(2)

@@ -162,8 +162,8 @@ def test_with_rmc_gpsd_reports_time_speed_and_track(tmp_path):
     from protocol.nmea import KNOT_MPS
 
     duration_s = 8.0
-    # the default date (2026-06-01): gpsd 3.22 moves a date before its own release 1024 weeks
-    # on (a GPS week-rollover guess), so a thesis-era 2014 date would come out in 2034
+    # the default date (2026-06-01): gpsd 3.22 moves a date before 2017 on by 1024 weeks (a GPS
+    # week-rollover guess; measured), so a thesis-era 2014 date would come out in 2034
     reports, sent_bytes = gpsd_reports(tmp_path, duration_s, ["--rmc"])
     items = NmeaParser().feed(sent_bytes)
     rmc = [i for i in items if type(i).__name__ == "UnknownSentence" and i.raw.startswith(b"$GPRMC")]
@@ -171,7 +171,8 @@ def test_with_rmc_gpsd_reports_time_speed_and_track(tmp_path):
     vtg = [i for i in items if isinstance(i, VtgSentence)]
     assert len(rmc) == len(gga) == len(vtg) == int(duration_s)
     tpv = [r for r in reports if r.get("class") == "TPV" and r.get("mode", 0) >= 2]
-    assert len(tpv) >= len(gga) - 3, reports  # gpspipe connects ~1 s late (as above)
+    # gpspipe connects ~1 s late (as above); gpsd may report a second twice: count distinct ones
+    assert len({r.get("time") for r in tpv}) >= len(gga) - 3, reports
     by_second = {round(g.utc_s): (g, v) for g, v in zip(gga, vtg)}
     day = datetime.datetime(2026, 6, 1, tzinfo=datetime.timezone.utc)
     for r in tpv:

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol.nmea import KNOT_MPS, GgaVtgPairer, NmeaConfig, NmeaParser, UnknownSentence, render_rmc, render_second
-from quadsitl.nodes.nmea_out import _WORST_FIX, NmeaOutput, check_budget, worst_case_second_bytes
+from quadsitl.nodes.nmea_out import _WORST_FIX, NmeaBudgetError, NmeaOutput, check_budget, worst_case_second_bytes
 from test_nmea import NAN, fixes, make_fix
 
 DATE = datetime.date(2026, 6, 1)
@@ -88,5 +88,54 @@ def test_the_date_rolls_over_at_midnight_and_the_budget_counts_the_rmc():
     assert check_budget(4800, NmeaConfig(rmc_date=DATE)) == pytest.approx(worst_case_second_bytes(
         NmeaConfig(rmc_date=DATE)) / 480)
     assert worst_case_second_bytes(NmeaConfig(rmc_date=DATE)) > 120
-    with pytest.raises(Exception, match="RMC\\+GGA\\+VTG"):
+    with pytest.raises(NmeaBudgetError, match="RMC\\+GGA\\+VTG.*at least 2400"):
         check_budget(1200, NmeaConfig(rmc_date=DATE))
+
+
+def test_a_fix_printed_as_midnight_carries_the_next_days_date():
+    # 86399.996 s prints 00:00:00.00 (the time field keeps 0.01 s): its RMC must carry the next
+    # day, as the following second's does; the day turns on the printed time, not the raw one
+    out = NmeaOutput(_Line(), NmeaConfig(rmc_date=DATE))
+    for k, utc in enumerate((86398.996, 86399.996, 0.996)):
+        out.on_gps(dataclasses.replace(make_fix(utc=utc), t_s=float(k)))
+    rmc = [pynmea2.parse(x.decode()) for x in out.line.data.splitlines() if x.startswith(b"$GPRMC")]
+    assert [(str(r.timestamp)[:8], r.datestamp) for r in rmc] == [
+        ("23:59:59", DATE), ("00:00:00", DATE + datetime.timedelta(days=1)),
+        ("00:00:01", DATE + datetime.timedelta(days=1))]
+
+
+@settings(max_examples=200, deadline=None)
+@given(fixes, st.floats(-179.9, 179.9))
+def test_rmc_variation_agrees_with_vtg_magnetic_course_and_stays_in_the_budget(fix, decl):
+    # NMEA: an easterly variation is subtracted from the true course; our VTG magnetic course is
+    # true - declination (east positive), so the RMC's variation is the declination, E when > 0,
+    # and true course - signed variation = VTG's magnetic course (to the printed 0.1 deg twice)
+    cfg = NmeaConfig(declination_deg=decl, rmc_date=DATE)
+    rmc_b, _, vtg_b = render_second(fix, cfg).splitlines()
+    rmc, vtg = pynmea2.parse(rmc_b.decode()), pynmea2.parse(vtg_b.decode())
+    signed = float(rmc.mag_variation) * (1 if rmc.mag_var_dir == "E" else -1)
+    assert abs(signed - decl) <= 0.05 + 1e-9
+    d = (float(rmc.true_course) - signed - float(vtg.mag_track) + 180) % 360 - 180
+    assert abs(d) <= 0.1 + 1e-6
+    # no fix renders a longer RMC than the budget's worst one
+    assert len(rmc_b) + 2 <= len(render_rmc(_WORST_FIX, DATE, NmeaConfig(declination_deg=-179.9, rmc_date=DATE)))
+
+
+def test_the_cli_says_when_date_or_rmc_cannot_take_effect(tmp_path):
+    import subprocess
+    import sys
+
+    def nmea(*args):
+        return subprocess.run([sys.executable, "-m", "quadsitl.cli", "nmea", "--port", "pty", "--speed", "max",
+                               "--linger", "0", "--duration", "1", *args], capture_output=True, text=True, timeout=60)
+
+    r = nmea("--date", "2020-01-01")  # no --rmc: nothing is dated
+    assert r.returncode == 0 and "ignored: --date" in r.stderr
+    r = nmea("--rmc", "--date", "2014-01-01")  # gpsd would read it as 2033
+    assert r.returncode == 0 and "warning: --date 2014-01-01" in r.stderr
+    # a replay sends the capture as it is: --rmc is ignored, and does not count in the budget
+    # (the capture's own bytes are what the line carries)
+    cap = tmp_path / "cap.log"
+    cap.write_bytes(render_second(make_fix(), NmeaConfig()))
+    r = nmea("--replay", str(cap), "--rmc", "--baud", "1200")
+    assert r.returncode == 0 and "--rmc: ignored with --replay" in r.stderr, r.stderr

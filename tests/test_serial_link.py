@@ -208,7 +208,7 @@ def test_byte_budget():
     assert check_budget(1200) == pytest.approx(118 / 120)  # fits, 98 % of the line
     with pytest.raises(NmeaBudgetError, match="120 B/s.*126"):
         check_budget(1200, wide)  # 1260 bit/s needed
-    with pytest.raises(NmeaBudgetError, match="at least 1180"):
+    with pytest.raises(NmeaBudgetError, match="at least 1200"):  # 1180 bit/s: the next standard rate
         check_budget(600)
     with pytest.raises(NmeaBudgetError):
         attach_nmea("pty", 300)

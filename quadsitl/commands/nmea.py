@@ -25,9 +25,9 @@ with a magnetic course and a 3-digit geoid), 64 without a fix. 8N1 spends 10 bit
 4800 baud carries 480 B/s: the pair fills 22-25 % of each second (0.22-0.25 s of line time).
 Below 1200 baud a worst-case second no longer fits and the command refuses to start. Ctrl-C (or SIGTERM) stops cleanly and prints a summary on stderr.
 
---rmc adds an RMC first in each second (time, date, speed, course: 191 B a second with GGA+VTG,
-2400 baud at least), which the Lassen SQ did not send but gpsd needs to report time and
-velocity.
+--rmc adds an RMC first in each second (time, date, speed, course: at most 191 B a second with
+GGA+VTG, 2400 baud at least), not the Lassen SQ's default output but what gpsd needs to report
+time and velocity.
 
 --replay FILE sends a recorded receiver's output instead (for example gpsd's regression
 captures): the file's bytes as they are, cut into the receiver's output cycles at each new fix
@@ -99,7 +99,11 @@ def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, 
     check_output_file(log_path, "--log", "nmea")
     log = open(log_path, "wb") if log_path else None
     try:
-        out, device = attach_nmea(port, baud, paced=speed is not None, log=log, config=nmea_config(rmc, rmc_date))
+        # a replay sends the capture as it is: --rmc plays no part (said above), not even in the budget
+        from protocol.nmea import NmeaConfig
+
+        cfg = nmea_config(rmc, rmc_date, "nmea") if cycles is None else NmeaConfig()
+        out, device = attach_nmea(port, baud, paced=speed is not None, log=log, config=cfg)
     except SerialLinkError as exc:
         click.echo(f"quadsitl nmea: {exc}", err=True)
         sys.exit(2)

@@ -14,7 +14,8 @@ from collections import Counter
 import numpy as np
 
 from protocol.nmea import DEFAULT_CONFIG, SECONDS_PER_DAY, NmeaConfig, render_second
-from protocol.serial_link import BITS_PER_BYTE_8N1, NmeaLine, SerialLinkError, check_baud, open_nmea_port
+from protocol.serial_link import (BITS_PER_BYTE_8N1, STANDARD_BAUDS, NmeaLine, SerialLinkError, check_baud,
+                                  open_nmea_port)
 from quadsitl.samples import GpsFix
 
 # Every field at its widest (docs/nmea.md "Byte budget"): the longest second a fix can render.
@@ -43,7 +44,7 @@ def check_budget(baud: int, config: NmeaConfig = DEFAULT_CONFIG, rate_hz: float 
     need = worst_case_second_bytes(config) * rate_hz
     have = baud / BITS_PER_BYTE_8N1
     if need > have:
-        lowest = need * BITS_PER_BYTE_8N1
+        lowest = next((b for b in STANDARD_BAUDS if b >= need * BITS_PER_BYTE_8N1), need * BITS_PER_BYTE_8N1)
         raise NmeaBudgetError(
             f"--baud {baud}: 8N1 carries {have:.0f} B/s but a second of {'RMC+' if config.rmc_date else ''}GGA+VTG "
             f"at {rate_hz:g} Hz "
@@ -67,16 +68,19 @@ class NmeaOutput:
         self.counters: Counter[str] = Counter()
         self._log = log  # a binary file: every byte written, for comparison with a consumer
         self._last_t_s: float | None = None
-        self._last_utc_s: float | None = None
+        self._last_utc_s: int | None = None  # the last fix's printed time of day, 0.01 s
         self._days = 0  # midnights passed since the first fix (RMC's date)
         self._byte_s = BITS_PER_BYTE_8N1 / line.baud
 
     def on_gps(self, fix: GpsFix) -> bytes:
         date = None
-        if self.config.rmc_date is not None:
-            if self._last_utc_s is not None and fix.utc_s < self._last_utc_s - SECONDS_PER_DAY / 2:
+        if self.config.rmc_date is not None and math.isfinite(fix.utc_s):
+            # the time of day as printed (to 0.01 s, wrapped): 86399.996 s prints 00:00:00.00 and
+            # must carry the next day's date, so the day turns on the printed value
+            cs = round(fix.utc_s * 100.0) % (SECONDS_PER_DAY * 100)
+            if self._last_utc_s is not None and cs < self._last_utc_s - SECONDS_PER_DAY * 50:
                 self._days += 1  # the time of day wrapped: past midnight
-            self._last_utc_s = fix.utc_s
+            self._last_utc_s = cs
             date = self.config.rmc_date + datetime.timedelta(days=self._days)
         data = render_second(fix, self.config, date)
         if self._last_t_s is not None:
