@@ -23,6 +23,7 @@ from quadsitl.samples import GpsFix
 
 from protocol import units
 from protocol.hil import encode_attitude, encode_global_position_int, encode_local_position_ned
+from protocol.logsource import UERE_M
 from protocol.mavlink import MAVLink, dialect, encode, make_mav
 
 M = dialect  # enum constants: M.MAV_PARAM_TYPE_REAL32, M.MAV_CMD_..., ...
@@ -319,8 +320,12 @@ class SigningConfig:
             raise ValueError(f"SigningConfig.initial_timestamp: expected [0, 2**48), got {self.initial_timestamp}")
 
 
-PROTECTED = frozenset({"COMMAND_LONG", "COMMAND_INT", "PARAM_SET", "REQUEST_DATA_STREAM"})
-"""Messages ignored (and counted) when signing is on and they arrive unsigned or badly signed."""
+UNSIGNED_ALLOWED = frozenset({"RADIO_STATUS"})
+"""With signing on, every other message that arrives unsigned or badly signed is ignored (and
+counted), as ArduPilot's signing does (its accept-unsigned callback lets RADIO_STATUS through, a
+radio's own report); until session 12 only COMMAND_LONG, COMMAND_INT, PARAM_SET and
+REQUEST_DATA_STREAM were checked, and an unsigned ground station could still read the
+parameters, set the mode or talk FTP."""
 
 # --------------------------------------------------------------------------- streams
 
@@ -423,7 +428,8 @@ class FaceStats:
     mode_requests: int = 0  # SET_MODE, DO_SET_MODE
     arming_requests: int = 0
     mission_requests: int = 0  # MISSION_REQUEST_LIST, MISSION_COUNT, MISSION_CLEAR_ALL
-    signing_unsigned: int = 0  # protected messages ignored: no signature
+    signing_unsigned: int = 0  # messages ignored with signing on: no signature
+    timesyncs: int = 0  # TIMESYNC requests answered
     signing_bad: int = 0  # protected messages ignored: wrong key / replayed timestamp
     sent: dict = field(default_factory=dict)  # message name -> packets emitted
 
@@ -539,7 +545,7 @@ class VehicleFace:
         """React to one message from the GCS link; returns the packets to send now."""
         self.stats.received += 1
         kind = msg.get_type()
-        if self.signing is not None and kind in PROTECTED:
+        if self.signing is not None and kind not in UNSIGNED_ALLOWED:
             ok = self._signature_ok(msg)
             if ok is None:
                 self.stats.signing_unsigned += 1
@@ -552,6 +558,15 @@ class VehicleFace:
             self.stats.unhandled += 1
             return []
         return handler(msg, now_s)
+
+    def _on_timesync(self, msg, now_s):
+        """A time-sync request (``tc1`` 0) is answered as common.xml defines and ArduPilot does:
+        ``tc1`` our own time, ns since the face started, ``ts1`` the request's echoed; a reply
+        (``tc1`` != 0: someone answering ours, which we never send) is ignored."""
+        if msg.tc1 != 0:
+            return []
+        self.stats.timesyncs += 1
+        return [self._out(M.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))]
 
     def _on_heartbeat(self, msg, now_s):
         if msg.type == M.MAV_TYPE_GCS:
@@ -608,9 +623,18 @@ class VehicleFace:
             return []
         if result == SetResult.ACCEPTED:
             self.stats.param_sets_accepted += 1
-        else:
-            self.stats.param_sets_rejected += 1
-        return [self._out(self._param_value(self.params.index(name)))]
+            return [self._out(self._param_value(self.params.index(name)))]
+        self.stats.param_sets_rejected += 1
+        # the PARAM_VALUE carries the value in force; a STATUSTEXT says why, as ArduPilot says
+        # "Param write denied (NAME)" (a ground station shows it; MAVProxy's own line only says
+        # the value came back different)
+        spec = self.params.spec(name)
+        why = {SetResult.OUT_OF_RANGE: f"outside {spec.min:g}..{spec.max:g}",
+               SetResult.WRONG_TYPE: "wrong type", SetResult.NOT_INTEGER: "not an integer",
+               SetResult.NOT_FINITE: "not finite", SetResult.REFUSED: "not possible now"}.get(result, result)
+        text = f"Param {name} denied: {why}"[:50]  # STATUSTEXT holds 50 characters
+        return [self._out(self._param_value(self.params.index(name))),
+                self._out(M.MAVLink_statustext_message(M.MAV_SEVERITY_WARNING, text.encode("ascii")))]
 
     # streams and commands
 
@@ -636,12 +660,10 @@ class VehicleFace:
         )
 
     def _on_command_int(self, msg, now_s):
-        if not self._for_us(msg.target_system, msg.target_component):
-            self.stats.not_for_us += 1
-            return []
-        self.stats.commands += 1
-        self.stats.commands_unsupported += 1
-        return [self._ack(msg, M.MAV_RESULT_UNSUPPORTED)]
+        """COMMAND_INT carries the same commands (common.xml: either carrier may be used); none
+        of ours takes a position, so its param1-4 mean what COMMAND_LONG's do and the command is
+        answered as over COMMAND_LONG."""
+        return self._on_command_long(msg, now_s)
 
     def _on_command_long(self, msg, now_s):
         if not self._for_us(msg.target_system, msg.target_component):
@@ -682,12 +704,14 @@ class VehicleFace:
             return [self._ack(msg, self._mode_result(msg.param1, msg.param2))]
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             # the estimator does not command the motors: it is armed while the vehicle flies
-            # (the heartbeat says so); arming it then is accepted (it holds), and everything
-            # else (disarming, or arming before the flight) is denied, not ours to do
+            # (the heartbeat says so); arming it then is accepted (it holds); disarming, or arming
+            # before the flight, FAILED, as ArduPilot answers an arming or disarming it could not
+            # do; a param1 other than 0 / 1 UNSUPPORTED, as ArduPilot's handler
             armed = self._last.armed if self._last is not None else False
-            want = msg.param1 == 1
             self.stats.arming_requests += 1
-            return [self._ack(msg, M.MAV_RESULT_ACCEPTED if want and armed else M.MAV_RESULT_DENIED)]
+            if msg.param1 not in (0.0, 1.0):
+                return [self._ack(msg, M.MAV_RESULT_UNSUPPORTED)]
+            return [self._ack(msg, M.MAV_RESULT_ACCEPTED if msg.param1 == 1.0 and armed else M.MAV_RESULT_FAILED)]
         if cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return [self._ack(msg, M.MAV_RESULT_ACCEPTED), self._out(self.autopilot_version())]
         if cmd == M.MAV_CMD_GET_HOME_POSITION:
@@ -700,6 +724,11 @@ class VehicleFace:
                 return self._answer_with(msg, "HOME_POSITION")
             if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
                 return [self._ack(msg, M.MAV_RESULT_ACCEPTED), self._out(self._heartbeat())]
+            if msg_id == M.MAVLINK_MSG_ID_SYSTEM_TIME:
+                # no UNIX time here (the simulated GPS carries no date): 0, as ArduPilot sends
+                # before its GPS has one; the boot time is the simulated clock's
+                boot_ms = self._last.time_boot_ms if self._last is not None else 0
+                return [self._ack(msg, M.MAV_RESULT_ACCEPTED), self._out(M.MAVLink_system_time_message(0, boot_ms))]
             if msg_id in _MSG_NAME:
                 return self._answer_with(msg, _MSG_NAME[msg_id])
             return [self._ack(msg, M.MAV_RESULT_DENIED)]
@@ -708,10 +737,12 @@ class VehicleFace:
 
     def _mode_result(self, base_mode, custom_mode) -> int:
         """DO_SET_MODE / SET_MODE: the one mode this vehicle has (``custom_mode``, STABILIZE) is
-        accepted; any other is FAILED, as ArduPilot answers a mode it cannot enter."""
+        accepted; any other is FAILED, as ArduPilot answers a mode it cannot enter; a request
+        without the custom-mode flag DENIED, as ArduPilot's (it names no ArduPilot mode)."""
         self.stats.mode_requests += 1
-        ok = (math.isfinite(base_mode) and math.isfinite(custom_mode)
-              and int(base_mode) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and custom_mode == self.custom_mode)
+        if not (math.isfinite(base_mode) and int(base_mode) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+            return M.MAV_RESULT_DENIED
+        ok = math.isfinite(custom_mode) and custom_mode == self.custom_mode
         return M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED
 
     def _on_set_mode(self, msg, now_s):
@@ -775,6 +806,16 @@ class VehicleFace:
             return refused
         # no missions, fences or rally points: an empty list ends the GCS's download at once
         return [self._out(M.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))]
+
+    def _on_mission_request_int(self, msg, now_s):
+        """An item of a list we reported empty: none exists, so MISSION_ACK INVALID_SEQUENCE at
+        once (the mission protocol's answer for a sequence number out of range), not silence."""
+        refused = self._mission_refusal(msg, MISSION_TYPES)
+        if refused is not None:
+            return refused
+        return [self._mission_ack(msg, M.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type)]
+
+    _on_mission_request = _on_mission_request_int  # the deprecated float form: the same answer
 
     def _on_mission_count(self, msg, now_s):
         """An upload: this vehicle stores no items, so an empty one is accepted at once (it is
@@ -926,8 +967,13 @@ def _gps_raw_int(fix: GpsFix | None):
     w = units.to_wire
     vel = fix.ground_speed
     # eph/epv here are HDOP/VDOP x 100 (common.xml), not the accuracy in cm HIL_GPS carries;
-    # the accuracies go in the MAVLink 2 extensions h_acc / v_acc (mm).
-    hdop = w(g, "eph", fix.hdop)
+    # the accuracies go in the MAVLink 2 extensions h_acc / v_acc (mm). HIL_GPS gives no HDOP:
+    # then the one its accuracy implies at the NMEA path's 2 m UERE (eph_m = HDOP x UERE), as
+    # ArduPilot always sends an HDOP (65535 read as HDOP 655.35 in a ground station)
+    dop = fix.hdop
+    if math.isnan(dop) and math.isfinite(fix.eph_m):
+        dop = fix.eph_m / UERE_M
+    hdop = w(g, "eph", dop)
     h_acc = 0 if math.isnan(fix.eph_m) else units.m_to_mm(fix.eph_m)
     v_acc = 0 if math.isnan(fix.epv_m) else units.m_to_mm(fix.epv_m)
     return M.MAVLink_gps_raw_int_message(

@@ -334,9 +334,11 @@ def test_compass_offsets_are_ardupilot_parameters():
     # 1-sigma (0.05 uT = 0.5 mG): 4 sigma = 2 mG
     assert [table[f"COMPASS_OFS_{a}"] for a in "XYZ"] == pytest.approx([-100.0, 50.0, -150.0], abs=2.0)
     assert table.set("COMPASS_OFS_Y", 80.0) == SetResult.ACCEPTED
+    # the other axes as shown when the set was made (the table follows the core's estimate
+    # since session 12, so read them now, not after the calibration has moved on)
+    set_x, set_z = (table[f"COMPASS_OFS_{a}"] * -1e-7 for a in "XZ")
     for _ in range(40):  # 0.16 s: at least one 8 Hz magnetometer reading after the set
         step()
-    set_x, set_z = (table[f"COMPASS_OFS_{a}"] * -1e-7 for a in "XZ")  # the others as shown
     assert core.config.mag_offsets_t == pytest.approx((set_x, -8e-6, set_z), rel=1e-5)
     assert core.mag_calibrator is not None  # restarted from the new offsets on a reading
     assert np.allclose(core.mag_offsets_b, (1e-5, -8e-6, 1.5e-5), atol=0.2e-6)  # 4 sigma of its 0.05 uT start

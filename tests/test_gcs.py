@@ -136,7 +136,11 @@ def test_param_set_semantics():
     ]:
         before = table[name]
         r = gcs.decode(face.handle(set_msg(gcs, name, value, ptype), 0))
-        assert len(r) == 1 and r[0].param_id == name and r[0].param_value == before, why
+        assert len(r) == 2 and r[0].param_id == name and r[0].param_value == before, why
+        # and a STATUSTEXT saying why, as ArduPilot's "Param write denied"
+        assert r[1].get_type() == "STATUSTEXT" and r[1].text.startswith(f"Param {name} denied: "), r[1].text
+        if why == SetResult.OUT_OF_RANGE:
+            assert f"outside {table.spec(name).min:g}..{table.spec(name).max:g}" in r[1].text
         assert table[name] == before
         assert table.rejected[why] >= 1
     assert len(changes) == n_changes and face.stats.param_sets_rejected == 5
@@ -290,13 +294,15 @@ def _command(face, gcs, command, *params):
 def test_mode_and_arming_are_answered_as_the_vehicle_stands():
     face, gcs, _, _ = face_and_gcs()
     # before the first snapshot the vehicle is disarmed (the heartbeat says STANDBY)
-    assert _command(face, gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0].result == M.MAV_RESULT_DENIED
+    assert _command(face, gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0].result == M.MAV_RESULT_FAILED
     face.tick(0.0, snap())
     flag = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     # the one mode there is (STABILIZE, 0) is accepted; another (LOITER, 5) cannot be entered
     assert _command(face, gcs, M.MAV_CMD_DO_SET_MODE, flag, 0)[0].result == M.MAV_RESULT_ACCEPTED
     assert _command(face, gcs, M.MAV_CMD_DO_SET_MODE, flag, 5)[0].result == M.MAV_RESULT_FAILED
     assert _command(face, gcs, M.MAV_CMD_DO_SET_MODE, flag, math.nan)[0].result == M.MAV_RESULT_FAILED
+    # no custom-mode flag: it names no ArduPilot mode, DENIED as ArduPilot answers it
+    assert _command(face, gcs, M.MAV_CMD_DO_SET_MODE, 0, 0)[0].result == M.MAV_RESULT_DENIED
     # the deprecated SET_MODE message is acknowledged as ArduPilot does: COMMAND_ACK, command 11
     for mode, result in ((0, M.MAV_RESULT_ACCEPTED), (5, M.MAV_RESULT_FAILED)):
         r = gcs.decode(face.handle(gcs.msg(M.MAVLink_set_mode_message(1, flag, mode)), 0))
@@ -304,8 +310,9 @@ def test_mode_and_arming_are_answered_as_the_vehicle_stands():
     assert face.handle(gcs.msg(M.MAVLink_set_mode_message(7, flag, 0)), 0) == []  # another system's
     # armed while it flies: arming is what holds (accepted), disarming is not ours to do
     assert _command(face, gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0].result == M.MAV_RESULT_ACCEPTED
-    assert _command(face, gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 0)[0].result == M.MAV_RESULT_DENIED
-    assert face.stats.mode_requests == 5 and face.stats.arming_requests == 3
+    assert _command(face, gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 0)[0].result == M.MAV_RESULT_FAILED
+    assert _command(face, gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 2)[0].result == M.MAV_RESULT_UNSUPPORTED
+    assert face.stats.mode_requests == 6 and face.stats.arming_requests == 4
 
 
 def test_get_message_interval_speaks_for_every_message():
@@ -358,16 +365,88 @@ def test_a_value_the_owner_refuses_is_answered_with_the_value_in_force():
     face = VehicleFace(params=table)
     gcs = Gcs()
     r = gcs.decode(face.handle(gcs.msg(M.MAVLink_param_set_message(1, 1, b"AHRS_PRIMARY", 3.0, M.MAV_PARAM_TYPE_REAL32)), 0))
-    assert [(m.param_id, m.param_value) for m in r] == [("AHRS_PRIMARY", 0.0)]
+    assert [(m.param_id, m.param_value) for m in r if m.get_type() == "PARAM_VALUE"] == [("AHRS_PRIMARY", 0.0)]
+    assert [m.text for m in r if m.get_type() == "STATUSTEXT"] == ["Param AHRS_PRIMARY denied: not possible now"]
     assert table.rejected[SetResult.REFUSED] == 1 and changes == []
     r = gcs.decode(face.handle(gcs.msg(M.MAVLink_param_set_message(1, 1, b"AHRS_PRIMARY", 2.0, M.MAV_PARAM_TYPE_REAL32)), 0))
     assert [(m.param_id, m.param_value) for m in r] == [("AHRS_PRIMARY", 2.0)] and changes == [("AHRS_PRIMARY", 2)]
     # an owner's check that fails is a refusal, still answered with the value in force
     table.validate = lambda n, v: {}[n]
     r = gcs.decode(face.handle(gcs.msg(M.MAVLink_param_set_message(1, 1, b"AHRS_PRIMARY", 1.0, M.MAV_PARAM_TYPE_REAL32)), 0))
-    assert [(m.param_id, m.param_value) for m in r] == [("AHRS_PRIMARY", 2.0)] and table.rejected[SetResult.REFUSED] == 2
+    assert [(m.param_id, m.param_value) for m in r if m.get_type() == "PARAM_VALUE"] == [("AHRS_PRIMARY", 2.0)]
+    assert table.rejected[SetResult.REFUSED] == 2
     # an owner that had to undo a change puts the value back and announces it
     table.restore("AHRS_PRIMARY", 1)
     r = gcs.decode([face.param_value_packet("AHRS_PRIMARY")])
     assert [(m.param_id, m.param_value, m.param_index) for m in r] == [("AHRS_PRIMARY", 1.0, 0)]
     assert changes == [("AHRS_PRIMARY", 2)]  # a restore is no change request
+
+
+# ------------------------------------------------------------------ session 12: a real MAVProxy session's gaps
+
+
+def test_with_signing_every_unsigned_message_but_radio_status_is_ignored():
+    # ArduPilot's signing lets only RADIO_STATUS through unsigned; until session 12 only four
+    # message types were checked, and an unsigned station could still list the parameters,
+    # set the mode or talk FTP
+    key = key_from_text("quadsitl")
+    face = VehicleFace(params=ParamTable(specs()), signing=SigningConfig(key, link_id=1, initial_timestamp=500))
+    unsigned, good = Gcs(), Gcs(key)
+    asks = [M.MAVLink_param_request_list_message(1, 1), M.MAVLink_set_mode_message(1, 1, 0),
+            M.MAVLink_mission_request_list_message(1, 1, 0), M.MAVLink_timesync_message(0, 5)]
+    for m in asks:
+        assert face.handle(unsigned.msg(m), 0) == []
+    assert face.stats.signing_unsigned == len(asks)
+    face.handle(unsigned.msg(M.MAVLink_radio_status_message(200, 190, 80, 10, 10, 0, 0)), 0)
+    assert face.stats.signing_unsigned == len(asks)  # RADIO_STATUS: not counted as refused
+    assert face.stats.param_lists == 0
+    face.handle(good.msg(M.MAVLink_param_request_list_message(1, 1)), 0)  # signed: the download starts
+    assert face.stats.param_lists == 1
+
+
+def test_an_item_request_of_an_empty_list_is_refused_not_left_to_time_out():
+    face, gcs, _, _ = face_and_gcs()
+    for m in (M.MAVLink_mission_request_int_message(1, 1, 0, 0), M.MAVLink_mission_request_message(1, 1, 0, 2)):
+        r = gcs.decode(face.handle(gcs.msg(m), 0))
+        assert [(x.get_type(), x.type, x.mission_type) for x in r] == [
+            ("MISSION_ACK", M.MAV_MISSION_INVALID_SEQUENCE, m.mission_type)]
+
+
+def test_command_int_carries_the_same_commands_as_command_long():
+    face, gcs, _, _ = face_and_gcs()
+    face.tick(0.0, snap())
+
+    def cmd_int(command, *p):
+        p = list(p) + [0.0] * (4 - len(p))
+        return gcs.decode(face.handle(gcs.msg(M.MAVLink_command_int_message(1, 1, 0, command, 0, 0, *p, 0, 0, 0.0)), 0))
+
+    r = cmd_int(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    assert [x.get_type() for x in r] == ["COMMAND_ACK", "AUTOPILOT_VERSION"] and r[0].result == M.MAV_RESULT_ACCEPTED
+    r = cmd_int(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0)
+    assert r[0].command == M.MAV_CMD_DO_SET_MODE and r[0].result == M.MAV_RESULT_ACCEPTED
+    assert cmd_int(M.MAV_CMD_NAV_TAKEOFF)[0].result == M.MAV_RESULT_UNSUPPORTED
+
+
+def test_timesync_and_system_time_are_answered():
+    face, gcs, _, _ = face_and_gcs()
+    face.tick(0.0, snap(12.5))
+    # a request (tc1 0) gets our time in tc1 and its own ts1 back (common.xml); a reply is ignored
+    r = gcs.decode(face.handle(gcs.msg(M.MAVLink_timesync_message(0, 123456789)), 2.5))
+    assert [(x.get_type(), x.tc1, x.ts1) for x in r] == [("TIMESYNC", 2_500_000_000, 123456789)]
+    assert face.handle(gcs.msg(M.MAVLink_timesync_message(99, 5)), 2.5) == []
+    r = gcs.decode(face.handle(gcs.msg(M.MAVLink_command_long_message(
+        1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_SYSTEM_TIME, 0, 0, 0, 0, 0, 0)), 2.5))
+    assert [x.get_type() for x in r] == ["COMMAND_ACK", "SYSTEM_TIME"]
+    assert r[1].time_boot_ms == 12500 and r[1].time_unix_usec == 0  # no date: unknown, as ArduPilot without GPS time
+
+
+def test_gps_raw_int_gives_an_hdop_on_the_hil_path_too():
+    # HIL_GPS carries no HDOP (NaN after decoding); GPS_RAW_INT.eph is then the HDOP its
+    # accuracy implies at the 2 m UERE: 3.0 m -> 1.5 -> 150, not 65535 ("unknown", which a
+    # ground station shows as HDOP 655.35)
+    face, gcs, _, _ = face_and_gcs()
+    s = snap()
+    s.gps = GpsFix(0.0, 3, 44.22, 12.04, 50.0, np.array([3.0, 4.0, -1.0]), eph_m=3.0, epv_m=4.0, hdop=float("nan"))
+    face.set_rate("GPS_RAW_INT", 10.0)
+    r = [m for m in gcs.decode(face.tick(0.0, s)) if m.get_type() == "GPS_RAW_INT"]
+    assert r and r[0].eph == 150 and r[0].h_acc == 3000

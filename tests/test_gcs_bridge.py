@@ -161,3 +161,38 @@ def test_madgwick_s_gain_is_listed_as_it_is_set():
     # with the filter's own defaults beta follows the gyro error: that one is listed
     _, _, plain, _, _ = _flying(attitude=("madgwick",))
     assert "MADG_GYRO_ERR" in plain.face.params and "MADG_BETA" not in plain.face.params
+
+
+def test_the_compass_parameters_follow_the_core_and_a_set_keeps_the_other_axes():
+    # what the core changes by itself reaches the table and the ground station: a new automatic
+    # declination (the core turns to the IGRF value at the first fix; set on the core here as
+    # it does) and the hard iron the in-flight calibration learns (likewise). Until session 12
+    # the table held the values of the moment it was built, all flight: the 2.5 deg placeholder
+    # and zero offsets, and a set of one offset axis put the stale zeros back on the other two.
+    core, node, bridge, link, step = _flying(attitude=("dcm",))
+    gcs = Gcs()
+    table = bridge.face.params
+    link.sent.clear()
+    core.set_declination(math.radians(4.0), "igrf")
+    step()
+    assert table["COMPASS_DEC"] == pytest.approx(math.radians(4.0), abs=1e-7)
+    assert [v for n, v in _param_values(gcs, link.sent) if n == "COMPASS_DEC"] == [
+        pytest.approx(math.radians(4.0), abs=1e-7)]  # announced: 1.5 deg moved, ANNOUNCE_STEP 0.1
+    # a change below the step: followed in the table, not announced (no packet per frame)
+    link.sent.clear()
+    core.set_declination(math.radians(4.05), "igrf")
+    step()
+    assert table["COMPASS_DEC"] == pytest.approx(math.radians(4.05), abs=1e-7)
+    assert [n for n, _ in _param_values(gcs, link.sent)] == []
+    # the calibration's hard iron in force, ArduPilot's sign and unit (mG added to the raw field)
+    core.set_mag_offsets([2e-6, -1e-6, 3e-6])  # T subtracted from the raw reading
+    link.sent.clear()
+    step()
+    assert [table[f"COMPASS_OFS_{a}"] for a in "XYZ"] == pytest.approx([-20.0, 10.0, -30.0], abs=1e-3)
+    assert sorted(n for n, _ in _param_values(gcs, link.sent)) == ["COMPASS_OFS_X", "COMPASS_OFS_Y", "COMPASS_OFS_Z"]
+    # a ground station's set of one axis leaves the other two as the core holds them
+    link.inbox.append(gcs.msg(M.MAVLink_param_set_message(1, 1, b"COMPASS_OFS_Y", 5.0, M.MAV_PARAM_TYPE_REAL32)))
+    step()
+    step()
+    assert list(core.mag_offsets_b * -1e7) == pytest.approx([-20.0, 5.0, -30.0], abs=1e-3)
+    assert table["COMPASS_OFS_Y"] == pytest.approx(5.0, abs=1e-4)

@@ -62,9 +62,11 @@ def test_mavproxy_flies_along_and_sets_parameters(tmp_path):
         send("param set AHRS_PRIMARY 1")  # madgwick becomes primary
         time.sleep(0.7)
         send("param set AHRS_RP_P 99")  # out of range: refused, answered with 0.3
-        time.sleep(1.5)
+        # and said: the refusal's STATUSTEXT, which MAVProxy prints as "AP: ..."
+        wait_for("AP: Param AHRS_RP_P denied: outside 0..10", 5.0)
+        time.sleep(1.0)
         send("param show AHRS_RP_P")
-        wait_for("AHRS_RP_P", 5.0)
+        wait_for("AHRS_RP_P ", 5.0)
     finally:
         mp.kill()
         mp.wait(5)

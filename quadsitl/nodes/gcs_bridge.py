@@ -69,6 +69,11 @@ _MADGWICK_GAIN = ("MADG_GYRO_ERR", "MADG_BETA")  # one of the two is listed (doc
 
 T_PER_MGAUSS = 1e-7
 COMPASS_OFS_MAX_MG = 999.0  # |offset| < 1e-4 T, what CoreConfig.mag_offsets_t accepts
+ANNOUNCE_STEP = {"COMPASS_DEC": math.radians(0.1), "COMPASS_OFS_X": 1.0, "COMPASS_OFS_Y": 1.0, "COMPASS_OFS_Z": 1.0}
+"""The parameters the core changes by itself (the automatic declination at the first fix, the
+in-flight compass calibration's hard iron): the table follows them at every exchange, and a
+PARAM_VALUE goes out when one has moved this far (rad, mG) from the value last announced, so a
+ground station sees the value in force without a packet per frame while the calibration works."""
 
 
 def param_specs(node) -> list:
@@ -117,6 +122,7 @@ class GcsBridge:
         self.applied = 0
         self.refused = 0
         self.handler_errors: dict = {}  # message type -> messages the face raised on (see _handler_failed)
+        self._announced: dict = {}  # ANNOUNCE_STEP's parameters: the value last sent in a PARAM_VALUE
 
     def _ensure_face(self, node):
         if self.face is None:
@@ -145,12 +151,35 @@ class GcsBridge:
         into the table and out on every link, so no ground station keeps the refused one."""
         self.refused += 1
         self.face.params.restore(name, value)
+        self._announce(name)
+
+    def _announce(self, name: str) -> None:
+        """The PARAM_VALUE of ``name`` as the table holds it, on every link (and the GCS tlog)."""
         packet = self.face.param_value_packet(name)
         for link in self.links:
             link.send(packet)
         if self.tlog is not None:  # the GCS link's recording holds every packet it carried
-            t_us = self._t_us_last
-            self.tlog.write(t_us, packet)
+            self.tlog.write(self._t_us_last, packet)
+
+    def _follow_core(self, node) -> None:
+        """The compass parameters as the core holds them now (:data:`ANNOUNCE_STEP`): until
+        session 12 the table kept the values of the moment the face was built, so a ground
+        station read the 2.5 deg placeholder declination all flight, zero offsets while the
+        calibration had learnt the hard iron, and a set of one offset axis put the other two
+        back to those stale zeros. A set on its way in (queued, applied at the next frame) wins."""
+        core = node.core
+        live = {"COMPASS_DEC": float(core.declination_rad)}
+        for axis, v in zip("XYZ", -core.mag_offsets_b / T_PER_MGAUSS):
+            live[f"COMPASS_OFS_{axis}"] = float(v) + 0.0
+        queued = {name for name, _ in self.pending}
+        for name, value in live.items():
+            if name in queued or name not in self.face.params:
+                continue
+            self.face.params.restore(name, value)
+            last = self._announced.setdefault(name, value)
+            if abs(value - last) >= ANNOUNCE_STEP[name]:
+                self._announced[name] = value
+                self._announce(name)
 
     def apply_pending(self, node) -> None:
         """Apply queued PARAM_SETs to the node's core (called at the start of a frame); one that
@@ -212,6 +241,10 @@ class GcsBridge:
         tlog = self.tlog
         t_us = node.last_time_usec or 0
         self._t_us_last = t_us
+        try:
+            self._follow_core(node)
+        except Exception as exc:  # noqa: BLE001 - the ground-station link never stops the estimator
+            self._handler_failed("parameter refresh", exc)
         for link in self.links:
             while True:
                 msgs = link.recv_messages(0.0)
