@@ -44,6 +44,8 @@ ahrs's Madgwick, the Kalman filters with ahrs's EKF."""
 
 BATCH_RUNS_TARGET_S = 2e-6
 """Target cost of the batch-runs form per sample per run (issue 6)."""
+BATCH_RUNS_TARGET_RUNS = 1000
+"""The number of runs the batch-runs target is stated at (issue 6: R = 1000)."""
 
 MAX_RUNS_SAMPLES = 1000
 """The batch-runs form replays the first ``min(samples, MAX_RUNS_SAMPLES)`` samples of the data
@@ -605,10 +607,14 @@ def targets(result: dict) -> list:
         ours = f[name]["streaming"]["median_s"]
         out.append({"target": f"{name} streaming < {peer}", "ours_s": ours, "limit_s": ref,
                     "met": None if ref is None else ours < ref})
+    runs = result.get("config", {}).get("runs")
     for name in RUNS_FILTERS:
         ours = f[name]["batch_runs"]["median_s"]
-        out.append({"target": f"{name} batch_runs <= 2 us per sample per run", "ours_s": ours,
-                    "limit_s": BATCH_RUNS_TARGET_S, "met": ours <= BATCH_RUNS_TARGET_S})
+        # the target is defined at R = 1000 runs (per-call overhead shared by fewer runs costs
+        # more per run): not assessed at another R
+        met = ours <= BATCH_RUNS_TARGET_S if runs in (None, BATCH_RUNS_TARGET_RUNS) else None
+        out.append({"target": f"{name} batch_runs <= 2 us per sample per run (at {BATCH_RUNS_TARGET_RUNS} runs)",
+                    "ours_s": ours, "limit_s": BATCH_RUNS_TARGET_S, "met": met})
     return out
 
 
@@ -676,6 +682,7 @@ def table(result: dict) -> str:
     lines.append("")
     lines.append("targets:")
     for t in result["targets"]:
-        met = {True: "met", False: "MISSED", None: "n/a (peer not installed)"}[t["met"]]
+        met = {True: "met", False: "MISSED",
+               None: "not assessed (another --runs)" if "batch_runs" in t["target"] else "n/a (peer not installed)"}[t["met"]]
         lines.append(f"  {t['target']:46s} {_fmt(t['ours_s']):>10s} vs {_fmt(t['limit_s']):>10s}  {met}")
     return "\n".join(lines)

@@ -84,6 +84,20 @@ def json_text(obj, **kw) -> str:
     return json.dumps(jsonable(obj), allow_nan=False, **kw)
 
 
+def check_output_dir(path: str | None, option: str, prog: str) -> None:
+    """Exit 2 with one line when the folder ``path`` cannot be made or written: checked before
+    any work (the folder is created then), so none is lost to it."""
+    if not path:
+        return
+    try:
+        os.makedirs(path, exist_ok=True)
+        if not os.access(path, os.W_OK):
+            raise PermissionError(13, "not writable")
+    except OSError as exc:
+        click.echo(f"quadsitl {prog}: {option} {path}: {exc.strerror or exc}", err=True)
+        sys.exit(2)
+
+
 def check_output_file(path: str | None, option: str, prog: str) -> None:
     """Exit 2 with one line when ``path`` cannot be written (its folder missing, not a folder, or
     not writable; the path a folder): checked before any work, so none is lost to it."""

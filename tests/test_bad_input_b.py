@@ -349,3 +349,63 @@ def test_tune_config_refuses_them_too():
                          ({"seed": -1}, "seed"), ({"seed": 1.5}, "seed")):
         with pytest.raises(tune.TuneError, match=fragment):
             tune.TuneConfig(filter="dcm", trials=5, **kw)
+
+
+# ----------------------------------------------------------- session 12: a fresh user's second round
+
+
+def _broad_moving(path, n=400, moving_from=100):
+    """_broad_like with a motion phase from ``moving_from`` on, so that it scores."""
+    import scipy.io as sio
+
+    _broad_like(path, n)
+    d = sio.loadmat(path)
+    d["movement"] = (np.arange(n) >= moving_from).reshape(n, 1)
+    sio.savemat(path, {k: v for k, v in d.items() if not k.startswith("__")})
+    return path
+
+
+def test_broad_ctrl_c_keeps_the_finished_trials(tmp_path, monkeypatch):
+    # Ctrl-C after two of three trials: their table, a line saying so, exit 130 (as report and
+    # fly); until session 12 click's "Aborted!" (exit 1) threw the finished trials away
+    for name in ("a", "b", "c"):
+        _broad_moving(tmp_path / f"{name}.mat")
+    real, calls = broad.evaluate_trial, []
+
+    def evaluate(path, *a, **k):
+        calls.append(path)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(broad, "evaluate_trial", evaluate)
+    r = CliRunner().invoke(main, ["broad", str(tmp_path), "--workers", "1", "--no-plots"])
+    assert r.exit_code == 130, r.output
+    assert "interrupted after 2 of 3 trials" in r.output and "MEAN total_rmse_deg" in r.output
+    assert "Target: not assessed (interrupted: 2 of 3 trials)" in r.output
+
+
+def test_outputs_and_sizes_are_refused_before_any_work(tmp_path, monkeypatch):
+    def never(*a, **k):
+        raise AssertionError("work started although its output cannot be written")
+
+    # broad: an --out that cannot be made, refused before any filter runs (the table was lost
+    # after all the trials until session 12)
+    _broad_moving(tmp_path / "a.mat")
+    monkeypatch.setattr(broad, "evaluate_trial", never)
+    r = CliRunner().invoke(main, ["broad", str(tmp_path), "--workers", "1", "--out", "/proc/x"])
+    _one_line_exit_2(r, "quadsitl broad: --out /proc/x")
+    # tune: the same, before any flight is simulated
+    monkeypatch.setattr(tune, "run_tune", never)
+    r = CliRunner().invoke(main, ["tune", "--filter", "dcm", "--out", "/proc/x", "--trials", "5"])
+    _one_line_exit_2(r, "quadsitl tune: --out /proc/x")
+    # bench: a batch-runs call of 2.5e8 samples (tens of GB: it took the machine's 24 GB) or a
+    # flight of 1e8 samples are refused at once
+    for args in (["--runs", "100000", "--samples", "2500"], ["--samples", "100000000"], ["--runs", "1000000"]):
+        r = CliRunner().invoke(main, ["bench", *args, "--quiet"])
+        assert r.exit_code == 2, (args, r.output)
+
+
+def test_compass_cal_says_refine_does_not_apply_to_the_ellipsoid():
+    r = CliRunner().invoke(main, ["compass-cal", "--soft-iron", "--refine", "--duration", "10"])
+    assert r.exit_code == 0 and "ignored: --refine" in r.output

@@ -227,10 +227,12 @@ def test_broad_cli_reads_a_params_file_and_refuses_an_excerpt_without_motion(tmp
     expected = broad.evaluate_trial(d / f"{EXCERPT_TRIAL}.mat", filters=("madgwick",), n_samples=12000,
                                     params={"madgwick": broad.broad_params("madgwick").__class__(beta=0.5, zeta=0.0)})
     assert s["mean"]["madgwick"] == pytest.approx(expected["rmse"]["madgwick"], rel=1e-12)
-    # the first 3000 samples are all rest: nothing to score, a clear error and exit 1, in JSON too
+    # the first 3000 samples are all rest: nothing to score, refused before any filter runs
+    # (exit 2, as the README says; after all the trials with exit 1 until session 12), naming the
+    # first scored sample, in JSON too
     for extra in ([], ["--json"]):
         r = CliRunner().invoke(main, ["broad", str(d), "--samples", "3000", "--workers", "1", "--no-plots", *extra])
-        assert r.exit_code == 1 and "no trial has a scored sample" in r.output
+        assert r.exit_code == 2 and "no trial has a scored sample" in r.output and "the earliest is sample" in r.output
     # a params file for an unknown filter: exit 2 with the file named
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"filter": "mahony", "params": {}}))

@@ -8,7 +8,9 @@ from pathlib import Path
 
 import click
 
-from quadsitl.cli import json_text
+import numpy as np
+
+from quadsitl.cli import check_output_dir, json_text
 
 
 @click.command("broad")
@@ -48,39 +50,74 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
         sys.exit(2)
     paths = broad.trial_paths(d)
     if not paths:
-        raise click.ClickException(f"no BROAD .mat trials in {d}")
+        click.echo(f"quadsitl broad: no BROAD .mat trials in {d}", err=True)
+        sys.exit(2)
+    first_scored = []
     try:  # every trial readable before any filter runs: a damaged file costs no finished work
         for p in paths:
-            broad.load_trial(p)
+            tr = broad.load_trial(p)
+            scored = np.flatnonzero(np.asarray(tr.movement, dtype=bool) & np.isfinite(tr.q_ref[:, 0]))
+            first_scored.append(int(scored[0]) if scored.size else None)
     except broad.NotABroadTrial as exc:
         click.echo(f"quadsitl broad: {exc}", err=True)
         sys.exit(2)
+    known = [k for k in first_scored if k is not None]
+    if samples is not None and known and all(k >= samples for k in known):
+        # refused before the filters run: the trials begin at rest, and their first scored
+        # sample (motion phase with an optical reference) lies beyond the window
+        click.echo(f"quadsitl broad: --samples {samples}: no trial has a scored sample (motion phase with an "
+                   f"optical reference) in its first {samples} samples; the earliest is sample {min(known) + 1}: "
+                   "use a larger --samples, or whole trials", err=True)
+        sys.exit(2)
+    if not no_plots:
+        check_output_dir(out_dir, "--out", "broad")
     fn = partial(broad.evaluate_trial, n_samples=samples, params=params)
     results = []
     from quadsitl.progress import progress
 
+    interrupted = False
     with progress(len(paths), "BROAD trials") as bar:
-        if workers == 1:
-            for p in paths:
-                results.append(fn(p))
-                bar.update(1)
-        else:
-            from concurrent.futures import ProcessPoolExecutor
-
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for r in pool.map(fn, paths):
-                    results.append(r)
+        try:
+            if workers == 1:
+                for p in paths:
+                    results.append(fn(p))
                     bar.update(1)
+            else:
+                from concurrent.futures import ProcessPoolExecutor
+
+                pool = ProcessPoolExecutor(max_workers=workers)
+                try:
+                    for r in pool.map(fn, paths):
+                        results.append(r)
+                        bar.update(1)
+                except KeyboardInterrupt:
+                    for proc in list(getattr(pool, "_processes", {}).values()):  # stop the trials under way
+                        proc.terminate()
+                    raise
+                finally:
+                    pool.shutdown(wait=False, cancel_futures=True)
+        except KeyboardInterrupt:
+            interrupted = True
+    if interrupted:
+        # Ctrl-C: the table of the trials that finished, said so, exit 130 (as report and fly)
+        click.echo(f"\nquadsitl broad: interrupted after {len(results)} of {len(paths)} trials; the table below "
+                   "is over those" + ("" if results else " (none)"), err=True)
+        if not results:
+            sys.exit(130)
+        no_plots = True
     s = broad.summarize(results, d)
     s["params_files"] = sources
     s["samples"] = samples
     if samples is not None:  # BROAD's published figures are whole trials: no like-for-like target
         s["target"] = None
+    if interrupted:
+        s["interrupted"] = {"trials_done": len(results), "trials_asked": len(paths)}
+        s["target"] = None  # not over the trials BROAD published
     if not s["mean"]:
-        raise click.ClickException(
-            "no trial has a scored sample (motion phase with an optical reference)"
-            + (f" in its first {samples} samples; the trials start at rest: use a larger --samples or whole trials"
-               if samples is not None else ""))
+        click.echo("quadsitl broad: no trial has a scored sample (motion phase with an optical reference)"
+                   + (f" in its first {samples} samples; the trials start at rest: use a larger --samples or whole "
+                      "trials" if samples is not None else ""), err=True)
+        sys.exit(130 if interrupted else 1)
     if not no_plots:
         try:
             path = plot_rmse(s, out_dir)
@@ -89,6 +126,8 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
             click.echo("quadsitl broad: matplotlib is missing, no figure (pip install 'quadsitl[plot]')", err=True)
     if as_json:  # NaN (an unscored trial's figures) as null: strict JSON
         click.echo(json_text(s, indent=2, sort_keys=True))
+        if interrupted:
+            sys.exit(130)
         return
     cols = list(broad.FILTERS) + [f"broad_{a}" for a in ("madgwick", "mahony")]
     click.echo("BROAD total RMSE, deg (heading / inclination below)" + (f", first {samples} samples" if samples else ""))
@@ -119,6 +158,10 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
         click.echo(f"Target (best filter beats BROAD's Madgwick mean total on these {s['n_trials']} trials): "
                    + ("MET" if t["met"] else "MISSED")
                    + f" - {t['best_filter']} {t['ours_total_deg']:.3f} deg vs Madgwick {t['broad_madgwick_total_deg']:.3f} deg")
+    elif interrupted:
+        click.echo(f"Target: not assessed (interrupted: {len(results)} of {len(paths)} trials)")
+    if interrupted:
+        sys.exit(130)
 
 
 def plot_rmse(s: dict, out_dir) -> str:

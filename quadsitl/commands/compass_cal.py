@@ -46,6 +46,9 @@ def command(scenario_name, seed, duration, refine, soft_iron, out_path, as_json)
 
     sc = _load_scenario(scenario_name, None, seed)
     check_output_file(out_path, "--out", "compass-cal")
+    if refine and soft_iron:  # the refinement is a hard-iron EKF: the ellipsoid fit stands as it is
+        click.echo("quadsitl compass-cal: ignored: --refine (it refines the hard iron alone; --soft-iron fits "
+                   "the ellipsoid)", err=True)
     try:
         cal = calibrate_scenario(sc, duration_s=duration, refine=refine, soft_iron=soft_iron)
     except ValueError as exc:

@@ -69,6 +69,15 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
         ex, close = tune.make_executor(executor, workers)
     except tune.TuneError as exc:
         raise click.UsageError(str(exc)) from None
+    from quadsitl.cli import check_output_dir
+
+    try:  # before any flight: a folder that cannot be written would lose the search
+        check_output_dir(out_dir, "--out", "tune")
+    except SystemExit:
+        close()
+        raise
+    if resume and not cfg.results_path.exists():
+        click.echo(f"quadsitl tune: --resume: no {cfg.results_path} yet: starting afresh", err=True)
     done = 0
     if resume and cfg.results_path.exists():  # checked before any flight is simulated
         try:
