@@ -968,17 +968,23 @@ def plot_landscape(cfg: TuneConfig, summary: dict) -> list:
             ax.scatter([t["params"][d.field] for t in ts], [t["cost"] for t in ts], s=14, marker=mk,
                        alpha=0.7, label=lab)
         ax.axvline(summary["params_before"][d.field], color="grey", ls=":", label="default")
+        ax.axhline(summary["cost_before"], color="grey", ls="--", lw=0.8, label="defaults' cost")
         ax.scatter([summary["best_params"][d.field]], [summary["cost_after"]], marker="*", s=160, color="k",
                    zorder=5, label="best")
         ax.set_xscale("log")
         ax.set_xlabel(f"{d.label} = {d.field} [{d.unit}]")
-        ax.set_ylim(min(costs.min() if len(costs) else 0, summary["cost_after"]) * 0.95,
+        ax.set_ylim(min(costs.min() if len(costs) else 0, summary["cost_after"], summary["cost_before"]) * 0.95,
                     max(top, summary["cost_before"]) * 1.1)
         ax.grid(True, which="both", alpha=0.3)
     axes[0][0].set_ylabel(f"cost {cost_text(name, cfg.cost)}")
     axes[0][-1].legend(fontsize=7)
-    fig.suptitle(f"{name}: cost over {summary['n_flights']} flight(s), before {summary['cost_before']:.4g}, "
-                 f"after {summary['cost_after']:.4g}", fontsize=10)
+    beat = summary["cost_after"] < summary["cost_before"]
+    hidden = int(np.sum(costs > max(top, summary["cost_before"]) * 1.1)) if len(costs) else 0
+    fig.suptitle(f"{name}: cost over {summary['n_flights']} flight(s): defaults {summary['cost_before']:.4g}, "
+                 + (f"best {summary['cost_after']:.4g}" if beat else
+                    f"no trial beat them (best trial {summary['cost_after']:.4g})")
+                 + (f"; {hidden} trial(s) above the axis (it ends at the 90th percentile)" if hidden else ""),
+                 fontsize=10)
     fig.tight_layout()
     p = out / f"tune_{name}_landscape.png"
     fig.savefig(p, dpi=110)

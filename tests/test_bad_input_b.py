@@ -409,3 +409,27 @@ def test_outputs_and_sizes_are_refused_before_any_work(tmp_path, monkeypatch):
 def test_compass_cal_says_refine_does_not_apply_to_the_ellipsoid():
     r = CliRunner().invoke(main, ["compass-cal", "--soft-iron", "--refine", "--duration", "10"])
     assert r.exit_code == 0 and "ignored: --refine" in r.output
+
+
+def test_params_files_say_when_one_replaces_another_or_did_not_beat_the_defaults(tmp_path):
+    # report took the last of two files for one filter silently, and nothing said that a file
+    # holds a search that found nothing better than the defaults (beat_defaults false)
+    from quadsitl.commands.estimate import load_params
+
+    good = tmp_path / "a.json"
+    good.write_text(json.dumps({"filter": "dcm", "params": {"kp": 0.3}, "beat_defaults": True}))
+    worse = tmp_path / "b.json"
+    worse.write_text(json.dumps({"filter": "dcm", "params": {"kp": 0.1}, "beat_defaults": False}))
+    import click
+
+    @click.command()
+    def probe():
+        sources = {}
+        out = load_params([good, worse], sources=sources)
+        click.echo(f"kp={out['dcm'].kp} from={sources['dcm']}")
+
+    r = CliRunner().invoke(probe, [])
+    assert r.exit_code == 0, r.output
+    assert f"--params {worse} replaces {good} for dcm" in r.stderr
+    assert f"note: --params {worse}: its search found nothing better than dcm's defaults" in r.stderr
+    assert f"kp=0.1 from={worse}" in r.stdout

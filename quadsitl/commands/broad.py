@@ -37,12 +37,8 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
     from quadsitl import broad
     from quadsitl.commands.estimate import load_params
 
-    params, sources = {}, {}
-    for f in params_files:
-        for name, prm in load_params([f]).items():
-            if name in sources:
-                click.echo(f"quadsitl broad: --params {f} replaces {sources[name]} for {name}", err=True)
-            params[name], sources[name] = prm, str(f)
+    sources = {}  # the file each filter's parameters came from (the last one given)
+    params = load_params(params_files, sources=sources)  # says when a later file replaces an earlier one
     d = broad.default_dir() if directory is None else directory
     if not Path(d).is_dir():
         click.echo(f"quadsitl broad: {d}: no such directory"
@@ -99,6 +95,9 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
         except KeyboardInterrupt:
             interrupted = True
     if interrupted:
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cost the table
         # Ctrl-C: the table of the trials that finished, said so, exit 130 (as report and fly)
         click.echo(f"\nquadsitl broad: interrupted after {len(results)} of {len(paths)} trials; the table below "
                    "is over those" + ("" if results else " (none)"), err=True)
@@ -205,7 +204,8 @@ def plot_rmse(s: dict, out_dir) -> str:
     ax.set_title("BROAD: our filters beside BROAD's published one-set-for-all-trials results"
                  + (f"\nparameters: {', '.join(f'{n} from {os.path.basename(f)}' for n, f in src.items())}" if src
                     else "\nparameters: each filter's defaults (Madgwick zeta 0)")
-                 + (f", first {s['samples']} samples" if s.get("samples") else ""), fontsize=10)
+                 + (f"\nours over the first {s['samples']} samples; BROAD's bars are whole trials: not a like-for-like "
+                    "comparison (the target is not assessed)" if s.get("samples") else ""), fontsize=10)
     ax.grid(axis="y", which="both", alpha=0.3)
     ax.legend(fontsize=8, ncol=3)
     fig.tight_layout()

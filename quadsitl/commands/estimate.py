@@ -85,22 +85,36 @@ def core_options(f):
     return f
 
 
-def load_params(files, command: str | None = None) -> dict:
+def load_params(files, command: str | None = None, sources: dict | None = None) -> dict:
     """{filter name: params} from `quadsitl tune` result files; exit 2 on a bad file (the
-    message names ``command``: the running subcommand's, by default)."""
+    message names ``command``: the running subcommand's, by default). A later file for the same
+    filter replaces an earlier one, and a file whose search did not beat the defaults is
+    noted, both on stderr; ``sources`` (a dict) receives {filter name: file}."""
     from quadsitl.tune import TuneError, load_params_file
 
+    import json
+
+    if command is None:
+        ctx = click.get_current_context(silent=True)
+        command = ctx.info_name if ctx is not None and ctx.parent is not None else None
+    prog = f"quadsitl{' ' + command if command else ''}"
     out = {}
+    sources = {} if sources is None else sources
     for path in files or ():
         try:
             name, params = load_params_file(path)
         except (TuneError, ValueError, TypeError) as exc:
-            if command is None:
-                ctx = click.get_current_context(silent=True)
-                command = ctx.info_name if ctx is not None and ctx.parent is not None else None
-            click.echo(f"quadsitl{' ' + command if command else ''}: --params {path}: {exc}", err=True)
+            click.echo(f"{prog}: --params {path}: {exc}", err=True)
             sys.exit(2)
-        out[name] = params
+        if name in sources:
+            click.echo(f"{prog}: --params {path} replaces {sources[name]} for {name}", err=True)
+        try:  # a search that found nothing better writes its best trial anyway, marked so
+            if json.loads(open(path, encoding="utf-8").read()).get("beat_defaults") is False:
+                click.echo(f"{prog}: note: --params {path}: its search found nothing better than {name}'s defaults "
+                           "(beat_defaults false): these parameters scored no better on its flights", err=True)
+        except (OSError, ValueError, AttributeError):
+            pass
+        out[name], sources[name] = params, str(path)
     return out
 
 

@@ -495,6 +495,11 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
         except KeyboardInterrupt:
             interrupted = True
     if interrupted:
+        # a second Ctrl-C (an impatient user, or a wrapper passing the signal on) must not cost
+        # the tables of the first: from here on SIGINT is ignored until they are printed
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         # Ctrl-C: the tables of the seeds whose flights all finished (every scenario), said so
         done = {s for s in range(1, seeds + 1)
                 if all(any(r["scenario"] == sc and r["seed"] == s for r in results) for sc in SCENARIOS)}
