@@ -65,3 +65,32 @@ def progress(length: int, label: str, stream=None, **bar_options):
 
 
 __all__ = ["progress"]
+
+
+class worker_pool:
+    """``with worker_pool(n) as pool:`` a ProcessPoolExecutor whose workers are stopped on
+    Ctrl-C (the tasks already handed to them would run on, and the exit would wait for them),
+    then the KeyboardInterrupt goes on; the pool is shut down without waiting either way."""
+
+    def __init__(self, workers: int):
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.pool = ProcessPoolExecutor(max_workers=workers)
+
+    def __enter__(self):
+        return self.pool
+
+    def __exit__(self, kind, exc, tb):
+        if kind is not None and issubclass(kind, KeyboardInterrupt):
+            for proc in list(getattr(self.pool, "_processes", {}).values()):
+                proc.terminate()
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        return False
+
+
+def ignore_further_interrupts() -> None:
+    """After a first Ctrl-C, while the finished work is printed: a second one (an impatient
+    user, or a wrapper passing the signal on) must not cost it."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)

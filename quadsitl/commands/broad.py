@@ -69,7 +69,7 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
         check_output_dir(out_dir, "--out", "broad")
     fn = partial(broad.evaluate_trial, n_samples=samples, params=params)
     results = []
-    from quadsitl.progress import progress
+    from quadsitl.progress import ignore_further_interrupts, progress, worker_pool
 
     interrupted = False
     with progress(len(paths), "BROAD trials") as bar:
@@ -79,25 +79,14 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
                     results.append(fn(p))
                     bar.update(1)
             else:
-                from concurrent.futures import ProcessPoolExecutor
-
-                pool = ProcessPoolExecutor(max_workers=workers)
-                try:
+                with worker_pool(workers) as pool:  # Ctrl-C stops the trials under way
                     for r in pool.map(fn, paths):
                         results.append(r)
                         bar.update(1)
-                except KeyboardInterrupt:
-                    for proc in list(getattr(pool, "_processes", {}).values()):  # stop the trials under way
-                        proc.terminate()
-                    raise
-                finally:
-                    pool.shutdown(wait=False, cancel_futures=True)
         except KeyboardInterrupt:
             interrupted = True
     if interrupted:
-        import signal
-
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cost the table
+        ignore_further_interrupts()
         # Ctrl-C: the table of the trials that finished, said so, exit 130 (as report and fly)
         click.echo(f"\nquadsitl broad: interrupted after {len(results)} of {len(paths)} trials; the table below "
                    "is over those" + ("" if results else " (none)"), err=True)

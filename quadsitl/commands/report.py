@@ -466,7 +466,7 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
     tasks = [(sc, s, duration, s == 1 and not no_plots, compass_cal, gyro_cal_s, base)
              for s in range(1, seeds + 1) for sc in SCENARIOS]  # seed by seed: an interrupted run keeps whole seeds
     results = []
-    from quadsitl.progress import progress
+    from quadsitl.progress import ignore_further_interrupts, progress, worker_pool
 
     interrupted = False
     with progress(len(tasks), "flights") as bar:
@@ -476,30 +476,17 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
                     results.append(fly_one(t))
                     bar.update(1)
             else:
-                from concurrent.futures import ProcessPoolExecutor, as_completed
+                from concurrent.futures import as_completed
 
-                pool = ProcessPoolExecutor(max_workers=workers)
-                try:
+                with worker_pool(workers) as pool:  # Ctrl-C stops the flights under way
                     futs = [pool.submit(fly_one, t) for t in tasks]
                     for fu in as_completed(futs):
                         results.append(fu.result())
                         bar.update(1)
-                except KeyboardInterrupt:
-                    # the flights already handed to the workers would run on (and exit would wait
-                    # for them): stop the workers themselves
-                    for proc in list(getattr(pool, "_processes", {}).values()):
-                        proc.terminate()
-                    raise
-                finally:
-                    pool.shutdown(wait=False, cancel_futures=True)
         except KeyboardInterrupt:
             interrupted = True
     if interrupted:
-        # a second Ctrl-C (an impatient user, or a wrapper passing the signal on) must not cost
-        # the tables of the first: from here on SIGINT is ignored until they are printed
-        import signal
-
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        ignore_further_interrupts()  # a second Ctrl-C must not cost the tables of the first
         # Ctrl-C: the tables of the seeds whose flights all finished (every scenario), said so
         done = {s for s in range(1, seeds + 1)
                 if all(any(r["scenario"] == sc and r["seed"] == s for r in results) for sc in SCENARIOS)}
