@@ -90,7 +90,12 @@ class worker_pool:
 
 def ignore_further_interrupts() -> None:
     """After a first Ctrl-C, while the finished work is printed: a second one (an impatient
-    user, or a wrapper passing the signal on) must not cost it."""
+    user, or a wrapper passing the signal on) must not cost it. The handler in force before
+    comes back when the running click command ends (its context closes, on any exit): a process
+    that goes on (a test runner) must not keep SIGINT ignored, nor hand that to its children."""
     import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    ctx = click.get_current_context(silent=True)
+    if ctx is not None:
+        ctx.call_on_close(lambda: signal.signal(signal.SIGINT, previous))

@@ -433,3 +433,21 @@ def test_params_files_say_when_one_replaces_another_or_did_not_beat_the_defaults
     assert f"--params {worse} replaces {good} for dcm" in r.stderr
     assert f"note: --params {worse}: its search found nothing better than dcm's defaults" in r.stderr
     assert f"kp=0.1 from={worse}" in r.stdout
+
+
+def test_a_command_interrupted_once_gives_back_the_interrupt_handler(tmp_path, monkeypatch):
+    # broad ignores a second Ctrl-C while it prints what it finished; the handler in force
+    # before must come back when the command ends, or this process (and every child it starts
+    # afterwards, which inherits an ignored SIGINT) would no longer stop on Ctrl-C
+    import signal
+
+    _broad_moving(tmp_path / "a.mat")
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(broad, "evaluate_trial", interrupt)
+    before = signal.getsignal(signal.SIGINT)
+    r = CliRunner().invoke(main, ["broad", str(tmp_path), "--workers", "1", "--no-plots"])
+    assert r.exit_code == 130 and "interrupted after 0 of 1 trials" in r.output
+    assert signal.getsignal(signal.SIGINT) is before
