@@ -428,7 +428,7 @@ class FaceStats:
     mode_requests: int = 0  # SET_MODE, DO_SET_MODE
     arming_requests: int = 0
     mission_requests: int = 0  # MISSION_REQUEST_LIST, MISSION_COUNT, MISSION_CLEAR_ALL
-    signing_unsigned: int = 0  # messages ignored with signing on: no signature
+    signing_unsigned: int = 0  # messages ignored with signing on: no signature (all but RADIO_STATUS)
     timesyncs: int = 0  # TIMESYNC requests answered
     signing_bad: int = 0  # protected messages ignored: wrong key / replayed timestamp
     sent: dict = field(default_factory=dict)  # message name -> packets emitted

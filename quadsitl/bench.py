@@ -684,5 +684,5 @@ def table(result: dict) -> str:
     for t in result["targets"]:
         met = {True: "met", False: "MISSED",
                None: "not assessed (another --runs)" if "batch_runs" in t["target"] else "n/a (peer not installed)"}[t["met"]]
-        lines.append(f"  {t['target']:46s} {_fmt(t['ours_s']):>10s} vs {_fmt(t['limit_s']):>10s}  {met}")
+        lines.append(f"  {t['target']:62s} {_fmt(t['ours_s']):>10s} vs {_fmt(t['limit_s']):>10s}  {met}")
     return "\n".join(lines)

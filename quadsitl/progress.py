@@ -97,5 +97,5 @@ def ignore_further_interrupts() -> None:
 
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     ctx = click.get_current_context(silent=True)
-    if ctx is not None:
+    if ctx is not None and previous is not None:  # None: a handler from C, which cannot be put back
         ctx.call_on_close(lambda: signal.signal(signal.SIGINT, previous))

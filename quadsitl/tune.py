@@ -983,7 +983,7 @@ def plot_landscape(cfg: TuneConfig, summary: dict) -> list:
     fig.suptitle(f"{name}: cost over {summary['n_flights']} flight(s): defaults {summary['cost_before']:.4g}, "
                  + (f"best {summary['cost_after']:.4g}" if beat else
                     f"no trial beat them (best trial {summary['cost_after']:.4g})")
-                 + (f"; {hidden} trial(s) above the axis (it ends at the 90th percentile)" if hidden else ""),
+                 + (f"; {hidden} trial(s) above the axis (it ends at 1.1 x the larger of the 90th percentile and the defaults' cost)" if hidden else ""),
                  fontsize=10)
     fig.tight_layout()
     p = out / f"tune_{name}_landscape.png"

@@ -451,3 +451,22 @@ def test_a_command_interrupted_once_gives_back_the_interrupt_handler(tmp_path, m
     r = CliRunner().invoke(main, ["broad", str(tmp_path), "--workers", "1", "--no-plots"])
     assert r.exit_code == 130 and "interrupted after 0 of 1 trials" in r.output
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_broad_refuses_trials_without_any_motion_phase_before_work(tmp_path, monkeypatch):
+    # no trial has a motion phase with an optical reference at all: nothing can be scored, so
+    # nothing runs (until the session-12 review, every filter ran and the command exited 1)
+    def never(*a, **k):
+        raise AssertionError("a filter ran although nothing can be scored")
+
+    _broad_like(tmp_path / "a.mat")
+    monkeypatch.setattr(broad, "evaluate_trial", never)
+    for extra in ([], ["--samples", "100"]):
+        r = CliRunner().invoke(main, ["broad", str(tmp_path), "--workers", "1", "--no-plots", *extra])
+        _one_line_exit_2(r, "has a scored sample", "nothing to score")
+    # bench's cap is on the batch-runs call's own samples, min(--samples, 1000) per run:
+    # 20000 runs x min(2500, 1000) = 2e7, over the 1e7 cap (it counted 2500 per run before)
+    from quadsitl.commands.bench import command as bench_command
+
+    r = CliRunner().invoke(bench_command, ["--runs", "20000", "--samples", "2500"])
+    assert r.exit_code == 2 and "2e+07 samples per batch-runs call" in r.output

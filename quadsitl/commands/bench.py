@@ -16,9 +16,9 @@ from quadsitl.cli import json_text
               help="Samples of the thesis flight replayed by every measurement (250 Hz: 2500 = 10 s; at most "
                    "250000 = 1000 s).")
 @click.option("--runs", type=click.IntRange(min=1, max=100_000), default=1000, show_default=True,
-              help="Independent runs processed together by the batch-runs form (DCM, Madgwick); memory grows "
-                   "as runs x samples (1000 x 2500: about 0.35 GB, measured), so at most 100000 and runs x samples at most "
-                   "1e7.")
+              help="Independent runs processed together by the batch-runs form (DCM, Madgwick), each over the "
+                   "first min(--samples, 1000) samples; memory grows as their product (the defaults: about "
+                   "0.35 GB for the whole bench, measured), so at most 100000 runs and a product of at most 1e7.")
 @click.option("--scenario", "scenario_name", default="thesis", show_default=True,
               help="Scenario whose flight makes the data (preset name or TOML file).")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON (docs/bench.md).")
@@ -27,9 +27,13 @@ def command(repeats, samples, runs, scenario_name, as_json, quiet):
     """Time every filter update (streaming, batch, batch-runs), a physics step, a simulator
     frame and a HIL_SENSOR encode/decode, beside the thesis's MATLAB figures and the peers
     (ahrs, vqf: `pip install quadsitl[peers]`) measured in the same run on the same data."""
-    if runs * samples > 10_000_000:  # 1e7 samples x 3 arrays x 3 axes x 8 B x copies: a few GB
-        raise click.UsageError(f"--runs {runs} x --samples {samples} = {runs * samples:.3g} samples per batch-runs "
-                               "call: at most 1e7 (memory grows with it: 1000 x 2500 takes about 0.35 GB)")
+    from quadsitl.bench import MAX_RUNS_SAMPLES
+
+    per_call = runs * min(samples, MAX_RUNS_SAMPLES)  # the batch-runs form replays at most that many samples
+    if per_call > 10_000_000:
+        raise click.UsageError(f"--runs {runs} x min(--samples, {MAX_RUNS_SAMPLES}) = {per_call:.3g} samples per "
+                               "batch-runs call: at most 1e7 (memory grows with it: the default 1000 x 1000 takes "
+                               "about 0.35 GB in all)")
     from quadsitl import bench
     from sitl.scenario import ScenarioError, load_scenario
 

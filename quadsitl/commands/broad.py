@@ -58,7 +58,11 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
         click.echo(f"quadsitl broad: {exc}", err=True)
         sys.exit(2)
     known = [k for k in first_scored if k is not None]
-    if samples is not None and known and all(k >= samples for k in known):
+    if not known:
+        click.echo(f"quadsitl broad: no trial in {d} has a scored sample (a motion phase with an optical "
+                   "reference): nothing to score", err=True)
+        sys.exit(2)
+    if samples is not None and all(k >= samples for k in known):
         # refused before the filters run: the trials begin at rest, and their first scored
         # sample (motion phase with an optical reference) lies beyond the window
         click.echo(f"quadsitl broad: --samples {samples}: no trial has a scored sample (motion phase with an "
@@ -84,9 +88,9 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
                         results.append(r)
                         bar.update(1)
         except KeyboardInterrupt:
+            ignore_further_interrupts()  # at once: a second Ctrl-C must not cost what is finished
             interrupted = True
     if interrupted:
-        ignore_further_interrupts()
         # Ctrl-C: the table of the trials that finished, said so, exit 130 (as report and fly)
         click.echo(f"\nquadsitl broad: interrupted after {len(results)} of {len(paths)} trials; the table below "
                    "is over those" + ("" if results else " (none)"), err=True)

@@ -109,7 +109,9 @@ def load_params(files, command: str | None = None, sources: dict | None = None) 
         if name in sources:
             click.echo(f"{prog}: --params {path} replaces {sources[name]} for {name}", err=True)
         try:  # a search that found nothing better writes its best trial anyway, marked so
-            if json.loads(open(path, encoding="utf-8").read()).get("beat_defaults") is False:
+            from pathlib import Path
+
+            if json.loads(Path(path).read_text(encoding="utf-8")).get("beat_defaults") is False:
                 click.echo(f"{prog}: note: --params {path}: its search found nothing better than {name}'s defaults "
                            "(beat_defaults false): these parameters scored no better on its flights", err=True)
         except (OSError, ValueError, AttributeError):
@@ -184,7 +186,8 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
                    "(HEARTBEAT, streams, parameters). 'none' for no ground-station link.")
 @click.option("--signing-key", type=click.Path(exists=True, dir_okay=False), default=None,
               help="MAVLink 2 signing on the ground-station links: a file with 32 raw bytes, 64 hex digits "
-                   "or a passphrase (SHA-256, as MAVProxy's `signing setup`). Unsigned commands are ignored.")
+                   "or a passphrase (SHA-256, as MAVProxy's `signing setup`). Every unsigned message but RADIO_STATUS "
+                   "is ignored, as ArduPilot's signing does.")
 @click.option("--gps-serial", type=str, default=None,
               help="Take the GPS from NMEA GGA+VTG on this serial device or pty (as `quadsitl sim --nmea` "
                    "prints) instead of HIL_GPS.")

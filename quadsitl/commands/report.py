@@ -484,9 +484,9 @@ def command(seeds, duration, out_dir, as_json, workers, no_plots, compass_cal, g
                         results.append(fu.result())
                         bar.update(1)
         except KeyboardInterrupt:
+            ignore_further_interrupts()  # at once: a second Ctrl-C must not cost what is finished
             interrupted = True
-    if interrupted:
-        ignore_further_interrupts()  # a second Ctrl-C must not cost the tables of the first
+    if interrupted:  # a second Ctrl-C must not cost the tables of the first
         # Ctrl-C: the tables of the seeds whose flights all finished (every scenario), said so
         done = {s for s in range(1, seeds + 1)
                 if all(any(r["scenario"] == sc and r["seed"] == s for r in results) for sc in SCENARIOS)}
