@@ -192,7 +192,10 @@ def test_the_compass_parameters_follow_the_core_and_a_set_keeps_the_other_axes()
     assert sorted(n for n, _ in _param_values(gcs, link.sent)) == ["COMPASS_OFS_X", "COMPASS_OFS_Y", "COMPASS_OFS_Z"]
     # a ground station's set of one axis leaves the other two as the core holds them
     link.inbox.append(gcs.msg(M.MAVLink_param_set_message(1, 1, b"COMPASS_OFS_Y", 5.0, M.MAV_PARAM_TYPE_REAL32)))
+    link.sent.clear()
     step()
     step()
     assert list(core.mag_offsets_b * -1e7) == pytest.approx([-20.0, 5.0, -30.0], abs=1e-3)
+    # the set's answer is its one PARAM_VALUE: the bridge does not announce the value again
+    assert [v for n, v in _param_values(gcs, link.sent) if n == "COMPASS_OFS_Y"] == [pytest.approx(5.0)]
     assert table["COMPASS_OFS_Y"] == pytest.approx(5.0, abs=1e-4)

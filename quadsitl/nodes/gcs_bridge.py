@@ -204,10 +204,12 @@ class GcsBridge:
             # as ArduPilot's DCM takes a new declination: no jump, the compass turns the
             # headings onto it at each filter's gain
             core.set_declination(float(value), "parameter")
+            self._announced["COMPASS_DEC"] = float(value)  # the set's own answer said it already
             self.applied += 1
         elif name.startswith("COMPASS_OFS_"):
             ofs_mg = [float(self.face.params[f"COMPASS_OFS_{a}"]) for a in "XYZ"]
             core.set_mag_offsets([-v * T_PER_MGAUSS for v in ofs_mg])
+            self._announced[name] = float(value)  # the set's own answer said it already
             self.applied += 1
         elif name in GAINS:
             filt, fld, *_ = GAINS[name]
