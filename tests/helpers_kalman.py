@@ -14,6 +14,20 @@ M_N = F.mag_field_ned(1.0, math.radians(60.7), math.radians(2.5))
 FIELD = 0.47  # gauss; the filters normalise, any unit works
 
 
+BURST_DT = 0.01
+BURST_Q = F.quat_from_euler(0.05, 0.1, 0.3)  # the static attitude the burst tests hold
+
+
+def north_burst(seconds: float, start: int, stop: int, a: float = 4.0):
+    """``(dt, n, a_n, q_true)`` of the burst tests: a vehicle held at :data:`BURST_Q` for
+    ``seconds`` at 100 Hz, shaken by an unmodelled ``a`` m/s^2 north acceleration over samples
+    ``start:stop`` (4 m/s^2 tilts the apparent vertical by atan(4/9.8) = 22 deg)."""
+    n = int(seconds / BURST_DT)
+    a_n = np.zeros((n, 3))
+    a_n[start:stop, 0] = a
+    return BURST_DT, n, a_n, BURST_Q
+
+
 def simulate(omega_b, q0, dt, rng=None, *, gyro_bias=0.0, accel_bias=0.0, gyro_var=0.0, accel_var=0.0,
              mag_std=0.0, mag_every=1, a_n=None, m_n=M_N):
     """Sensor histories for body rates ``omega_b[N, 3]`` from ``q0``; sample k sees the attitude

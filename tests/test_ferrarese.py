@@ -28,7 +28,7 @@ from estimators.ferrarese import (
 from estimators.triad import triad_quat
 from quadsitl import frames as F
 
-from helpers_kalman import run, simulate
+from helpers_kalman import north_burst, run, simulate
 
 SEED = 2014
 P_DEF = FerrareseParams()
@@ -346,11 +346,7 @@ def test_gps_acceleration_removes_the_disturbance():
     # with accel_ref_n and use_gps_accel the TRIAD primary reference is g_n - a_n, exact, so
     # roll/pitch stay noise-driven (< 1 deg: accelerometer noise 0.063/9.8 rad = 0.4 deg per
     # sample, smoothed) against > 5 deg without. (Heading is compass-noise-driven either way.)
-    dt = 0.01
-    n = int(4 / dt)
-    a_n = np.zeros((n, 3))
-    a_n[100:200, 0] = 4.0
-    q_true = F.quat_from_euler(0.05, 0.1, 0.3)
+    dt, n, a_n, q_true = north_burst(4, 100, 200)
     errs = {}
     for use in (True, False):
         rng = np.random.default_rng(SEED + 5)

@@ -30,7 +30,7 @@ from estimators.triad import triad_quat
 from quadsitl import frames as F
 
 from helpers_attitude import heading_error, sinusoid_attitude, synth_imu, tilt_error
-from helpers_kalman import run, simulate
+from helpers_kalman import north_burst, run, simulate
 
 SEED = 3296  # Suh's first page
 P_THESIS = SuhParams()  # original tuning, thesis sensor noise (R_a = 0.004, R_g = 1e-5)
@@ -441,11 +441,7 @@ def test_adaptive_external_acceleration_limits_tilt_error():
     # before it (1-2 s) plus one sample of the non-adaptive lean (0.45 deg: what a detection on
     # the first sample lets through): ~0.5 deg; measured 0.08 here, 0.05-0.16 on seeds +3..+8,
     # against 18.8 deg without adaptation. A detection one sample late leans 0.9 deg.
-    dt = 0.01
-    n = int(6 / dt)
-    a_n = np.zeros((n, 3))
-    a_n[200:300, 0] = 4.0
-    q_true = F.quat_from_euler(0.05, 0.1, 0.3)
+    dt, n, a_n, q_true = north_burst(6, 200, 300)
     rng = np.random.default_rng(SEED + 3)
     q, gyro, accel, mag = simulate(np.zeros((n, 3)), q_true, dt, rng, gyro_var=1e-5, accel_var=0.004,
                                    mag_every=12, a_n=a_n)
@@ -472,11 +468,7 @@ def test_gps_acceleration_removes_the_disturbance():
     # direction would otherwise redistribute that split within a looser prior.
     # THEN max error < 1.5 deg and, 1 s after the burst, within 0.2 deg of the undisturbed run,
     # while ignoring the GPS acceleration costs more than 5 deg.
-    dt = 0.01
-    n = int(4 / dt)
-    a_n = np.zeros((n, 3))
-    a_n[100:200, 0] = 4.0
-    q_true = F.quat_from_euler(0.05, 0.1, 0.3)
+    dt, n, a_n, q_true = north_burst(4, 100, 200)
     errs = []
     for burst, use in ((True, True), (False, True), (True, False)):
         rng = np.random.default_rng(SEED + 4)

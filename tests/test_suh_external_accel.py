@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers_kalman import simulate
+from helpers_kalman import north_burst, simulate
 from scipy.spatial.transform import Rotation
 
 from estimators.suh import SuhFilter, SuhParams, external_accel_cov
@@ -57,11 +57,7 @@ def test_burst_inflates_only_the_burst_direction_in_the_filter():
     # THEN on every mode-2 sample Qa is rank one: its two smaller eigenvalues are zero to
     # rounding (1e-12 of the largest), and its large one is along the burst direction; a Qa
     # with |lambda - mu| would carry ~mu (>= 0.004) in those two directions as well.
-    dt = 0.01
-    n = int(4 / dt)
-    a_n = np.zeros((n, 3))
-    a_n[200:300, 0] = 4.0
-    q_true = F.quat_from_euler(0.05, 0.1, 0.3)
+    dt, n, a_n, q_true = north_burst(4, 200, 300)
     _, gyro, accel, mag = simulate(np.zeros((n, 3)), q_true, dt, None, mag_every=12, a_n=a_n)
     f = SuhFilter(SuhParams(), q0=q_true)
     burst_b = F.quat_to_dcm(q_true).T @ np.array([1.0, 0.0, 0.0])
