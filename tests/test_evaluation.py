@@ -240,6 +240,42 @@ def test_report_plots_are_written(tmp_path):
         assert head == b"\x89PNG\r\n\x1a\n"
 
 
+def test_attitude_error_plot_says_what_runs_off_its_scale(tmp_path):
+    # the error panels are scaled to the scored errors (99.5th percentile); a larger error
+    # elsewhere (here a 40 deg yaw spike before the mission start) is named on the panel, so the
+    # figure never hides it
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as real_plt
+
+    from quadsitl.commands.report import FILTERS, _plot_attitude_errors
+
+    class KeepFigures:  # plt as the function uses it, keeping each figure for inspection
+        def __init__(self):
+            self.figs = []
+
+        def subplots(self, *a, **k):
+            return real_plt.subplots(*a, **k)
+
+        def close(self, fig):
+            self.figs.append(fig)
+
+    t = np.arange(0.0, 20.0, 0.1)
+    err = {f: np.column_stack([np.sin(t), np.cos(t), 0.5 * np.sin(t)]) for f in FILTERS}
+    err["dcm"] = err["dcm"].copy()
+    err["dcm"][(t > 2) & (t < 3), 2] = 40.0  # before the mission start: not scored
+    shim = KeepFigures()
+    _plot_attitude_errors(shim, "thesis", {"t_s": t, "mission_start_s": 5.0, "euler_err_deg": err},
+                          str(tmp_path))
+    (fig,) = shim.figs
+    texts = [[tx.get_text() for tx in ax.texts] for ax in fig.axes]
+    real_plt.close(fig)
+    assert texts[0] == [] and texts[1] == []  # roll, pitch: nothing beyond the scale
+    assert texts[2] == ["off scale (peak |error|, deg): dcm 40"]
+
+
 def test_progress_writes_log_lines_when_not_a_terminal():
     # stderr to a file or pipe: click's bar would print only its label until the end; the log
     # form writes a line per 10 % (and at the end) with the count and the elapsed time

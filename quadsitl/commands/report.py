@@ -384,6 +384,11 @@ def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
         lim = max(2.0, float(np.nanpercentile(np.abs(np.concatenate(
             [d["euler_err_deg"][f][m, j] for f in FILTERS])), 99.5)) * 1.2) if m.any() else 5.0
         ax.set_ylim(-lim, lim)
+        peak = {f: float(np.nanmax(np.abs(d["euler_err_deg"][f][:, j]))) for f in FILTERS}
+        cut = [f"{f} {v:.0f}" for f, v in peak.items() if v > lim]
+        if cut:  # the scale follows the scored errors; say what runs off it rather than hide it
+            ax.text(0.01, 0.97, f"off scale (peak |error|, deg): {', '.join(cut)}", transform=ax.transAxes,
+                    va="top", fontsize=7, color="0.3")
         ax.set_ylabel(f"{a} error, deg")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7, ncol=2)
