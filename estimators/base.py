@@ -81,6 +81,29 @@ def finite_sample(*arrays) -> bool:
     return all(a is None or bool(np.all(np.abs(a) <= MAX_ABS_SAMPLE)) for a in arrays)  # NaN fails too
 
 
+MAX_PARAM = 1e9
+"""The largest value a positive filter parameter (a variance, a standard deviation, a time
+constant) may take. Beyond it the squares and products the filters form at construction
+overflow (``init_att_std_rad = 1e300`` raised an OverflowError); 1e9 is far above any physical
+value in the parameters' units and its square is still exact to 1 part in 1e16 of itself."""
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_positive(name: str, value, unit: str) -> None:
+    """A filter parameter in ``(0, MAX_PARAM]`` (``unit`` for the message), else ``ValueError``."""
+    if not (_number(value) and 0.0 < value <= MAX_PARAM):
+        raise ValueError(f"{name} must be a number in (0, {MAX_PARAM:g}] {unit}, got {value!r}")
+
+
+def check_nonneg(name: str, value, unit: str) -> None:
+    """A filter parameter in ``[0, MAX_PARAM]``, else ``ValueError``."""
+    if not (_number(value) and 0.0 <= value <= MAX_PARAM):
+        raise ValueError(f"{name} must be a number in [0, {MAX_PARAM:g}] {unit}, got {value!r}")
+
+
 MAX_GPS_DELAY_S = 2.0
 """s, the largest ``gps_delay_s`` a filter accepts (the simulator's largest GPS latency)."""
 

@@ -20,7 +20,17 @@ import math
 
 import numpy as np
 
+from estimators.base import MAX_ABS_SAMPLE, finite_sample
 from quadsitl.frames import GRAVITY
+
+
+def _vector_arg(name: str, v, shape=(3,)) -> np.ndarray:
+    """A constructor's initial value: finite, within ``MAX_ABS_SAMPLE``, of the given shape."""
+    a = np.asarray(v, dtype=float)
+    if a.shape != shape or not finite_sample(a):
+        raise ValueError(f"{name} must be {' x '.join(map(str, shape))} finite numbers within "
+                         f"{MAX_ABS_SAMPLE:g} (unit of the readings), got {v!r}")
+    return a.copy()
 
 # ----------------------------------------------------------------------------- IMU at rest
 
@@ -33,7 +43,8 @@ class ImuRestCalibrator:
     ``accel_bias_b = mean(accel_b) - accel_rest_b`` (= mean + [0, 0, g] when level) and
     ``gyro_bias_b = mean(gyro_b)``; variances are per axis (diagonal covariance), population
     (divide by n) as in the thesis, ``sample`` variants divide by n - 1. Non-finite samples
-    are rejected and counted (``counters['nonfinite']``)."""
+    are rejected and counted (``counters['nonfinite']``), and so are samples beyond
+    ``MAX_ABS_SAMPLE`` (estimators.base): one 1e200 reading would make the variance infinite."""
 
     def __init__(self, accel_rest_b=(0.0, 0.0, -GRAVITY)):
         self.accel_rest_b = np.asarray(accel_rest_b, dtype=float)
@@ -47,7 +58,7 @@ class ImuRestCalibrator:
     def update(self, gyro_b, accel_b) -> None:
         """One sample: gyro rad/s FRD, accel m/s^2 FRD (Welford: mean += d/n, M2 += d (x - mean))."""
         x = np.concatenate([np.asarray(gyro_b, float).reshape(3), np.asarray(accel_b, float).reshape(3)])
-        if not np.all(np.isfinite(x)):
+        if not finite_sample(x):
             self.counters["nonfinite"] += 1
             return
         self.n += 1
@@ -105,7 +116,8 @@ class MagOffsetLearner:
     clipped to ``max_change`` in norm: with a residual offset e, ``|B2| - |B1| ~ e . dB / |H|``,
     so the step removes the component of e along dB. ArduPilot's constants (milligauss) are
     gain 0.01, max_change 10 mG, min_diff 50 mG; here in the unit of the readings, defaults
-    in tesla (1 mG = 1e-7 T). Non-finite readings are rejected and counted."""
+    in tesla (1 mG = 1e-7 T). Non-finite readings, and readings beyond ``MAX_ABS_SAMPLE``
+    (whose |B2| - |B1| overflows), are rejected and counted."""
 
     def __init__(self, history_size: int = 20, gain: float = 0.01, max_change: float = 1e-6, min_diff: float = 5e-6, offsets0=None):
         if not (isinstance(history_size, int) and history_size >= 1):
@@ -119,7 +131,7 @@ class MagOffsetLearner:
         self.gain = gain
         self.max_change = max_change
         self.min_diff = min_diff
-        self._offsets = np.zeros(3) if offsets0 is None else np.asarray(offsets0, float).copy()
+        self._offsets = np.zeros(3) if offsets0 is None else _vector_arg("offsets0", offsets0)
         self._history = None  # raw readings, (N, 3)
         self._index = 0
         self.counters = {"nonfinite": 0, "skipped": 0, "steps": 0}
@@ -135,7 +147,7 @@ class MagOffsetLearner:
     def update(self, mag_b) -> np.ndarray:
         """Consume one reading, return the offsets."""
         m = np.asarray(mag_b, float).reshape(3)
-        if not np.all(np.isfinite(m)):
+        if not finite_sample(m):
             self.counters["nonfinite"] += 1
             return self.offsets_b
         if self._history is None:
@@ -204,8 +216,9 @@ class CrassidisMagCalibrator:
     (b in units of |H|, D dimensionless) for conditioning. ``noise_std`` is the per-axis sensor
     noise (same unit). ``bias0``/``soft_iron0`` initial guess (default zero), ``p0_bias``
     (unit of the readings) and ``p0_soft_iron`` (dimensionless) initial 1-sigma.
-    Non-finite readings are rejected and counted; so are readings whose innovation fails a
-    chi-square gate (``gate_sigma`` sigmas).
+    Non-finite readings and readings beyond ``MAX_ABS_SAMPLE`` are rejected and counted
+    (``nonfinite``); so are readings whose innovation fails a chi-square gate (``gate_sigma``
+    sigmas).
 
     Start it near the answer: ``bias0`` from a batch fit (:func:`hard_iron_known_norm`,
     :func:`hard_iron_least_squares`), as the estimator core does. The EKF's convergence is
@@ -231,14 +244,19 @@ class CrassidisMagCalibrator:
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if not (math.isfinite(process_std) and process_std >= 0.0):
             raise ValueError(f"process_std must be a finite number >= 0, got {process_std!r}")
+        if p0_bias is not None and not (0.0 < p0_bias <= MAX_ABS_SAMPLE):
+            raise ValueError(f"p0_bias must be a number in (0, {MAX_ABS_SAMPLE:g}] (unit of the readings) or None, "
+                             f"got {p0_bias!r}")
+        if not field_norm <= MAX_ABS_SAMPLE:
+            raise ValueError(f"field_norm must be at most {MAX_ABS_SAMPLE:g}, got {field_norm!r}")
         self.field_norm = float(field_norm)
         self._s = 1.0 / self.field_norm
         self._sigma2 = (noise_std * self._s) ** 2  # per-axis noise variance, units of |H|^2
         self._x = np.zeros(9)
         if bias0 is not None:
-            self._x[:3] = np.asarray(bias0, float) * self._s
+            self._x[:3] = _vector_arg("bias0", bias0) * self._s
         if soft_iron0 is not None:
-            D0 = np.asarray(soft_iron0, float)
+            D0 = _vector_arg("soft_iron0", soft_iron0, (3, 3))
             self._x[3:] = D0[_IU, _JU]
         pb = (p0_bias * self._s) if p0_bias is not None else 0.5
         self._P = np.diag([pb**2] * 3 + [p0_soft_iron**2] * 6)
@@ -270,8 +288,9 @@ class CrassidisMagCalibrator:
 
     def update(self, mag_b) -> bool:
         """One reading; True when it was fused."""
-        B = np.asarray(mag_b, float).reshape(3) * self._s
-        if not np.all(np.isfinite(B)):
+        raw = np.asarray(mag_b, float).reshape(3)
+        B = raw * self._s
+        if not finite_sample(raw):
             self.counters["nonfinite"] += 1
             return False
         self._P += np.diag(self._Qk)

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MAX_ABS_SAMPLE, MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay  # noqa: F401
+from estimators.base import check_positive as _positive
 from estimators.common import ALIGN_MAG_WAIT_S, AveragedGpsGravity, HeadingAge, StaticMonitor
 from estimators.common import heading_turn, initial_alignment
 from estimators.common import mag_floor, norm3, quat_to_rows, release_direction
@@ -55,11 +56,6 @@ design (r = 0.1, P0 stds 0.05 and 0.01) carried to the thesis's scale by this fa
 
 class _Degenerate(Exception):
     pass
-
-
-def _positive(name: str, value, unit: str) -> None:
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0.0):
-        raise ValueError(f"{name} must be a finite number > 0 {unit}, got {value!r}")
 
 
 @dataclass(frozen=True)

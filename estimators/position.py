@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from estimators.base import check_nonneg as nonneg  # noqa: F401  (the position filters' checks)
+from estimators.base import check_positive as positive  # noqa: F401
 from estimators.common import batch_dt
 from quadsitl.frames import GRAVITY, R_AIR, geodetic_to_ned, quat_rotate
 from quadsitl.samples import BaroSample, GpsFix
@@ -46,18 +48,6 @@ TEMPERATURE_RANGE_K = (150.0, 400.0)
 R_OVER_G = R_AIR / GRAVITY
 """R/g in m/K: the 29.271267 of eq. 3.35 (ArduPilot typed 29.271267; R_AIR/GRAVITY = 29.271247,
 a relative difference of 7e-7, i.e. 0.07 mm at 100 m)."""
-
-
-def positive(name: str, value: float, unit: str) -> None:
-    """Parameter check of the position filters: finite and > 0 (``unit`` for the message)."""
-    if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f"{name} must be a finite number > 0 {unit}, got {value!r}")
-
-
-def nonneg(name: str, value: float, unit: str) -> None:
-    """Parameter check of the position filters: finite and >= 0."""
-    if not (math.isfinite(value) and value >= 0.0):
-        raise ValueError(f"{name} must be a finite number >= 0 {unit}, got {value!r}")
 
 
 def earth_accel(q_nb, accel_b) -> np.ndarray:

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators.base import MIN_ACCEL_NORM, BadTimeStep, check_dt, check_gps_delay, finite_sample  # noqa: F401
+from estimators.base import check_positive as _positive
 from estimators.common import ALIGN_MAG_WAIT_S, AveragedGpsGravity, HeadingAge, StaticMonitor
 from estimators.common import heading_turn, initial_alignment
 from estimators.common import mag_floor, release_direction, yaw_turned
@@ -49,11 +50,6 @@ N_STATE = 9
 
 _I3 = np.eye(3)
 _I9 = np.eye(N_STATE)
-
-
-def _positive(name: str, value: float, unit: str) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
-        raise ValueError(f"{name} must be a finite number > 0 {unit}, got {value!r}")
 
 
 @dataclass(frozen=True)

@@ -363,13 +363,13 @@ class EstimatorCore:
                 # the EKF scales everything by |H|: carry its estimate over to the IGRF norm
                 self.mag_calibrator = self._crassidis(cal.bias_b, cal.soft_iron_D, self._mag_p0_bias)
         v = np.asarray(fix.v_n, dtype=float)
-        if self._gps_prev is not None and np.all(np.isfinite(v)):
+        if self._gps_prev is not None and v.shape == (3,) and usable3(v):
             t0, v0 = self._gps_prev
             dt = fix.t_s - t0
             if 0.0 < dt <= 5.0:
                 self._accel_ref_n = (v - v0) / dt
                 self._accel_ref_fresh = True
-        if np.all(np.isfinite(v)):
+        if v.shape == (3,) and usable3(v):
             self._gps_prev = (fix.t_s, v)
 
     def _crassidis(self, bias0=None, soft_iron0=None, p0_bias=MAG_P0_BIAS_T) -> CrassidisMagCalibrator:
@@ -429,12 +429,13 @@ class EstimatorCore:
             del buf[: n - MAG_BUFFER_MAX // 2]
 
     def _calibrated_mag(self, mag_b):
-        """The reading the filters see (``mag_calibration``); non-finite readings pass through
-        for the filters to reject."""
+        """The reading the filters see (``mag_calibration``); readings the filters would refuse
+        (non-finite, or beyond ``MAX_ABS_SAMPLE``) pass through uncorrected for them to reject
+        and count, and never reach a calibrator."""
         kind = self.config.mag_calibration
         m = np.asarray(mag_b, dtype=float)
         off = self.config.mag_offsets_t
-        if not np.all(np.isfinite(m)):
+        if m.shape != (3,) or not usable3(m):
             return mag_b
         soft = self.config.mag_soft_iron_m
         if kind == "none":

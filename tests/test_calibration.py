@@ -228,3 +228,56 @@ def test_crassidis_bad_input():
     np.testing.assert_array_equal(cal.bias_b, 0.0)
     with pytest.raises(ValueError, match="field_norm"):
         CrassidisMagCalibrator(field_norm=0.0, noise_std=1.0)
+
+
+# ------------------------------------------------------------------ huge finite readings (session 13)
+
+HUGE = (1e10, 1e150, 1e200, 1e300)  # finite, beyond estimators.base.MAX_ABS_SAMPLE (1e9)
+
+
+@pytest.mark.parametrize("huge", HUGE)
+def test_calibrators_reject_a_huge_finite_reading_and_stay_finite(huge):
+    # one reading of 1e200 made the rest calibrator's variance infinite, Premerlani's offsets
+    # NaN (inf * 0 in the max_change clip) and was fused by Crassidis's EKF (bias NaN); it is a
+    # bad sample like NaN: refused, counted, the state unchanged
+    rng = np.random.default_rng(SEED)
+    rest = ImuRestCalibrator()
+    for _ in range(50):
+        rest.update(rng.normal(0, 1e-3, 3), [0.0, 0.0, -GRAVITY] + rng.normal(0, 0.05, 3))
+    before = (rest.gyro_bias_b, rest.gyro_var, rest.accel_bias_b, rest.accel_var)
+    rest.update([huge, 0.0, 0.0], [0.0, 0.0, -GRAVITY])
+    rest.update([0.0, 0.0, 0.0], [0.0, -huge, -GRAVITY])
+    assert rest.counters["nonfinite"] == 2 and rest.n == 50
+    for a, b in zip(before, (rest.gyro_bias_b, rest.gyro_var, rest.accel_bias_b, rest.accel_var)):
+        np.testing.assert_array_equal(a, b)
+
+    learner = MagOffsetLearner()
+    for R in Rotation.random(40, random_state=SEED):
+        learner.update(R.inv().apply(H_N) + [10e-6, -5e-6, 15e-6])
+    off = learner.offsets_b
+    learner.update([huge, huge, 0.0])
+    assert learner.counters["nonfinite"] == 1
+    np.testing.assert_array_equal(learner.offsets_b, off)
+
+    cal = CrassidisMagCalibrator(field_norm=47e-6, noise_std=0.3e-6, bias0=[10e-6, -5e-6, 15e-6])
+    assert not cal.update([huge, huge, 0.0]) and cal.counters == {"nonfinite": 1, "rejected": 0, "fused": 0}
+    np.testing.assert_array_equal(cal.bias_b, [10e-6, -5e-6, 15e-6])
+    assert np.all(np.isfinite(cal.covariance))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, 1e300])
+def test_calibrators_refuse_a_non_finite_start(bad):
+    # an initial value the state could not leave (NaN offsets reject nothing and correct every
+    # reading to NaN) is a configuration error, said at construction
+    with pytest.raises(ValueError, match="offsets0"):
+        MagOffsetLearner(offsets0=[bad, 0.0, 0.0])
+    with pytest.raises(ValueError, match="bias0"):
+        CrassidisMagCalibrator(field_norm=47e-6, noise_std=0.3e-6, bias0=[0.0, bad, 0.0])
+    with pytest.raises(ValueError, match="soft_iron0"):
+        CrassidisMagCalibrator(field_norm=47e-6, noise_std=0.3e-6, soft_iron0=np.full((3, 3), bad))
+    with pytest.raises(ValueError, match="p0_bias"):
+        CrassidisMagCalibrator(field_norm=47e-6, noise_std=0.3e-6, p0_bias=bad)
+    with pytest.raises(ValueError, match="p0_bias"):
+        CrassidisMagCalibrator(field_norm=47e-6, noise_std=0.3e-6, p0_bias=-1.0)
+    with pytest.raises(ValueError, match="soft_iron0"):
+        CrassidisMagCalibrator(field_norm=47e-6, noise_std=0.3e-6, soft_iron0=np.zeros(3))  # not 3 x 3

@@ -42,8 +42,10 @@ BIAS_G = np.array([0.003, 0.002, 0.004])  # rad/s, thesis section 3.1.5
 
 
 def test_params_validation_names_field_range_and_value():
-    with pytest.raises(ValueError, match=r"q_att.*> 0.*0"):
+    with pytest.raises(ValueError, match=r"q_att.*\(0, 1e\+09\].*0"):
         FerrareseParams(q_att=0.0)
+    with pytest.raises(ValueError, match=r"init_att_std.*\(0, 1e\+09\].*1e\+300"):
+        FerrareseParams(init_att_std=1e300)  # was an OverflowError at the filter's construction
     with pytest.raises(ValueError, match=r"triad_min_sin.*\(0, 1\)"):
         FerrareseParams(triad_min_sin=1.5)
     with pytest.raises(TypeError):

@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 
+from estimators.base import MAX_PARAM
 from estimators.ferrarese import FerrareseFilter, FerrareseParams
 from quadsitl import frames as F
 
@@ -20,7 +21,8 @@ SEED = 20261213
 
 @pytest.mark.parametrize("field, value", [("accel_norm_std", 0.0), ("accel_norm_std", -1.0),
                                           ("accel_norm_std", math.nan), ("bias_learn_max_rate", 0.0),
-                                          ("bias_learn_max_rate", math.inf)])
+                                          ("bias_learn_max_rate", math.inf),
+                                          ("accel_norm_std", 1e300)])
 def test_options_refuse_non_positive_or_non_finite_values(field, value):
     with pytest.raises(ValueError, match=field):
         FerrareseParams(**{field: value})
@@ -112,13 +114,13 @@ def test_both_options_inert_are_the_thesis_filter_bit_for_bit():
                                    gyro_var=1e-5, accel_var=0.004, mag_std=0.005, mag_every=31,
                                    a_n=_shove(n, dt))
     a = run(FerrareseFilter(q0=q[0]), gyro, accel, mag, dt)
-    inert = FerrareseFilter(FerrareseParams(accel_norm_std=1e300, bias_learn_max_rate=1e300), q0=q[0])
+    inert = FerrareseFilter(FerrareseParams(accel_norm_std=MAX_PARAM, bias_learn_max_rate=MAX_PARAM), q0=q[0])
     b = run(inert, gyro, accel, mag, dt)
     assert inert._r_scale == 1.0
     np.testing.assert_array_equal(a, b)
     heading = FerrareseParams(meas_var_yaw=100.0)
     c = run(FerrareseFilter(heading, q0=q[0]), gyro, accel, mag, dt)
-    d = run(FerrareseFilter(dataclasses.replace(heading, accel_norm_std=1e300), q0=q[0]), gyro, accel, mag, dt)
+    d = run(FerrareseFilter(dataclasses.replace(heading, accel_norm_std=MAX_PARAM), q0=q[0]), gyro, accel, mag, dt)
     np.testing.assert_array_equal(c, d)
     assert np.abs(c - a).max() > 1e-6  # meas_var_yaw does act, so the second check means something
 

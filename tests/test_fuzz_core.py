@@ -28,7 +28,7 @@ CONFIGS = {
                                                 position="ardupilot"),
 }
 
-WEIRD = (math.nan, math.inf, -math.inf, 1e30, 1e6)
+WEIRD = (math.nan, math.inf, -math.inf, 1e300, 1e30, 1e6)
 N_FRAMES = 700
 
 frame = st.one_of(
@@ -105,3 +105,27 @@ def test_no_stream_of_broken_frames_breaks_the_core(name, events, seed):
             t = max(t, t_frame)
         out = core.process(ImuSample(t_frame, gyro, acc), mag, baro, gps)
         _check(out, (name, i, kind, what, value))
+
+
+@pytest.mark.parametrize("kind, extra", [("premerlani", {}), ("crassidis", {"mag_offsets_t": (0.0, 0.0, 0.0)})])
+@pytest.mark.parametrize("huge", [1e200, 1e300])
+def test_one_huge_compass_reading_does_not_cost_the_compass(kind, extra, huge):
+    # session 13 audit: one finite reading of 1e200-1e300 T went into the core's calibrator
+    # (Premerlani's clip computed inf * 0, Crassidis fused it), its offsets became NaN and every
+    # later reading was corrected to NaN: each filter counted 55 rejected samples of 56 and flew
+    # on without a compass. Now the reading is refused before the calibrator, once per filter.
+    core = EstimatorCore(CoreConfig(declination_deg=0.0, mag_calibration=kind, **extra))
+    accel = np.array([0.0, 0.0, -GRAVITY])
+    field = np.array([2e-5, 0.0, 4e-5])
+    n_mag = 0
+    for k in range(2000):
+        mag = None
+        if k % 31 == 0:
+            n_mag += 1
+            mag = MagSample(k * 0.004, np.array([huge, huge, 0.0]) if k == 310 else field)
+        core.process(ImuSample(k * 0.004, np.zeros(3), accel), mag)
+    offsets = core.mag_calibrator.offsets_b if kind == "premerlani" else core.mag_calibrator.bias_b
+    assert np.all(np.isfinite(offsets)), offsets
+    assert n_mag == 65
+    for name, f in core.filters.items():
+        assert f.counters["nonfinite"] == 1, (name, f.counters)

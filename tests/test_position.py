@@ -233,6 +233,12 @@ def test_params_validated():
         Params(max_gps_rejects=0)
     with pytest.raises(ValueError, match="time_constant_xy_s"):
         APParams(time_constant_xy_s=float("nan"))
+    # a finite but huge value was an OverflowError at construction (a gain 1/tau^3, a variance
+    # std^2); every such parameter now says its range, up to 1e9
+    with pytest.raises(ValueError, match=r"time_constant_xy_s.*\[0, 1e\+09\].*1e\+300"):
+        APParams(time_constant_xy_s=1e300)
+    with pytest.raises(ValueError, match=r"gps_vel_noise_m_s.*\(0, 1e\+09\]"):
+        Params(gps_vel_noise_m_s=1e300)
     with pytest.raises(TypeError):
         PositionKalman(APParams())
 

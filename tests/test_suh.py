@@ -58,8 +58,10 @@ def tilt_b(q):
 
 
 def test_params_validation_names_field_range_and_value():
-    with pytest.raises(ValueError, match=r"accel_noise_var.*> 0.*-1"):
+    with pytest.raises(ValueError, match=r"accel_noise_var.*\(0, 1e\+09\].*-1"):
         SuhParams(accel_noise_var=-1.0)
+    with pytest.raises(ValueError, match=r"init_att_std_rad.*\(0, 1e\+09\].*1e\+300"):
+        SuhParams(init_att_std_rad=1e300)  # was an OverflowError at the filter's construction
     with pytest.raises(ValueError, match=r"ext_acc_window.*\[1, 1000\].*0"):
         SuhParams(ext_acc_window=0)
     with pytest.raises(ValueError, match="mag_inclination_rad"):
