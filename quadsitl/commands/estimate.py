@@ -177,10 +177,12 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
               help="Sensor link to listen on (udp:HOST:PORT = bind there; answers go to the sender).")
 @core_options
 @click.option("--tlog", "tlog_path", type=click.Path(dir_okay=False), default=None,
-              help="Record the sensor link (frames in, answers out) to this .tlog.")
+              help="Record the sensor link (frames in, answers out) to this .tlog, stamped with the "
+                   "simulated time from 0 us (not Unix time): the same bytes for the same flight.")
 @click.option("--gcs-tlog", "gcs_tlog_path", type=click.Path(dir_okay=False), default=None,
               help="Record the ground-station link(s) (what the ground station sent, what the vehicle "
-                   "answered and streamed) to this .tlog, stamped with the simulated time of the last frame.")
+                   "answered and streamed) to this .tlog, stamped with the simulated time of the last frame; "
+                   "its traffic follows the wall clock (rates per real second), so it differs run to run.")
 @click.option("--gcs", "gcs", multiple=True, default=("udpout:127.0.0.1:14550",), show_default=True,
               help="Ground-station link(s), repeatable: the node looks like an ArduPilot copter there "
                    "(HEARTBEAT, streams, parameters). 'none' for no ground-station link.")

@@ -215,7 +215,8 @@ def format_table(m: dict, title: str) -> str:
                    "and settling: 12.4 s into the thesis scenario).")
 @click.option("--seed", type=SEED, default=None, help="Override the scenario's random seed.")
 @click.option("--tlog", "tlog_path", default="flight.tlog", show_default=True, type=click.Path(dir_okay=False),
-              help="Recording of the sensor link (frames and every answer).")
+              help="Recording of the sensor link (frames and every answer), stamped with the simulated "
+                   "time from 0 us (not Unix time): the same bytes for the same seed.")
 @click.option("--each-primary", is_flag=True,
               help="Fly once more with each attitude filter as primary and report the tracking error of each.")
 @click.option("--gcs", "gcs", multiple=True, default=(),
