@@ -108,7 +108,7 @@ class StaticMonitor:
     specific force, once per episode, and returns KNOCKED if they disagree by more than
     STATIC_TILT_TOL_RAD plus the tilt a held horizontal acceleration could explain (the filter
     then restores its start covariance for attitude and gyro bias, state kept, and
-    re-converges), else PASSED. After KNOCKED it returns RECOVERING for the rest of that episode
+    re-converges; Suh also restores its accelerometer bias, state and covariance, since session 13), else PASSED. After KNOCKED it returns RECOVERING for the rest of that episode
     (Suh stays in its mode 1, or its own residual would shut the accelerometer out again);
     otherwise MOVING (an episode that passed the check changes nothing, a hover included).
 

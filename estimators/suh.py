@@ -634,16 +634,18 @@ class SuhFilter(HeadingAge):
         return self._q.copy()
 
     def _reconverge(self) -> None:
-        """The static policy fired: attitude and gyro bias back to their start covariance
-        (uncorrelated with the rest; the accelerometer-bias block and the state are kept) and
-        the external-acceleration history cleared."""
-        P = self._P.copy()
-        keep = P[BA, BA].copy()
-        P[:, :] = 0.0
-        P[ATT, ATT] = self._P0[ATT, ATT]
-        P[BG, BG] = self._P0[BG, BG]
-        P[BA, BA] = keep
-        self._P = P
+        """The static policy fired: attitude and gyro bias back to their start covariance, the
+        accelerometer bias back to its start (state 0, start covariance; everything
+        uncorrelated), and the external-acceleration history cleared.
+
+        The accelerometer bias goes back too (session 13): at rest a bias across gravity is
+        indistinguishable from tilt (docs/kalman_attitude.md 1.6), so while the attitude was
+        knocked off the filter moved part of the error into the bias, and kept with its small
+        covariance that bias holds the attitude at the tilt it explains: from a 30 deg start
+        with the default P0 the filter settled 5.7 / 2.5 deg off (roll / pitch, 120 s) with
+        -0.42 / 0.95 m/s^2 of horizontal bias, 50 prior sigmas."""
+        self._P = self._P0.copy()  # block diagonal: the three start blocks, no correlation
+        self._ba = np.zeros(3)
         self._res[:] = 0.0
         self._n_res = 0
         self._excess = [-math.inf] * (self.params.ext_acc_hold + 1)

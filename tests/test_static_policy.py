@@ -65,8 +65,8 @@ def test_a_filter_knocked_off_at_rest_reconverges(name):
     # with it: one check per static episode (before and after the glitch), the second fires
     # (2 s after the glitch), and 20-30 s after the glitch the tilt is below a twentieth of the
     # 20 deg it left (measured: Suh 0.07, Ferrarese 0.5 deg, its x gyro bias still being
-    # re-learnt) and the heading, which the tilted compass residual drove 16 deg off in Suh,
-    # below a fifth of that (measured 2.1 deg, a tail of the vertical gyro-bias estimate that
+    # re-learnt; Suh 0.15 since it also restores its accelerometer bias, session 13) and the heading, which the tilted compass residual drove 16 deg off in Suh,
+    # below a fifth of that (measured 2.1 deg, 1.8 since session 13, a tail of the vertical gyro-bias estimate that
     # the knocked-off episode corrupted, learnt back through the compass over tens of seconds)
     assert c_on["static_checks"] == 2 and c_on["static_reconverge"] == 1
     tilt_on, head_on = _errors_deg(q_on, 30.0, 40.0)

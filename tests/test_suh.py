@@ -178,6 +178,36 @@ def test_converges_from_30_deg_on_static_data():
     assert err[int(10 / dt):].max() < 1.0
 
 
+def test_static_policy_takes_back_the_accel_bias_learnt_while_knocked_off():
+    # GIVEN the same 30 deg start but the default P0 (init_att_std 0.1 rad: the start sits 5
+    # sigma out, a lie the filter believes). The first seconds read the error as external
+    # acceleration (mode 2) and as bias: 0.08 rad/s of gyro bias and 0.6 m/s^2 of horizontal
+    # accelerometer bias (30 prior sigmas) on this seed, the tilt drifting to 13 deg. The static
+    # policy fires once the bias-corrected gyro is quiet (11 s here).
+    # THEN it restores the accelerometer bias too (state 0, start covariance): at rest a bias
+    # across gravity is tilt (1.6), so a bias kept from the knocked-off episode held the
+    # attitude at the tilt it explains (before session 13: 3.1 / 1.3 deg roll / pitch off from
+    # 15 to 40 s on this seed, measured). From 15 s
+    # roll and pitch stay within 0.5 deg (noise-driven error ~0.1 deg) and the bias ends within
+    # one prior sigma (0.02 m/s^2) of the true zero.
+    # (Not every seed reaches the policy: when the first check, 2 s into the rest, finds the
+    # walk just under its 5.6 deg threshold, the error stays ~6 deg; docs/kalman_attitude.md 1.10.)
+    dt = 0.004
+    n = int(40 / dt)
+    q_true = F.quat_from_euler(0.2, -0.1, 1.0)
+    rng = np.random.default_rng(SEED)
+    q, gyro, accel, mag = simulate(np.zeros((n, 3)), q_true, dt, rng, gyro_var=1e-5, accel_var=0.004,
+                                   mag_std=0.005, mag_every=31)
+    q0 = F.quat_mul(q_true, F.quat_from_rotvec(np.radians([20.0, 15.0, 15.0])))
+    f = SuhFilter(q0=q0)
+    est = run(f, gyro, accel, mag, dt)
+    assert f.counters["static_reconverge"] == 1
+    err = np.degrees(np.abs(F.euler_error(est, q)))
+    assert err[: int(12 / dt), :2].max() > 10.0  # the knocked-off episode happened
+    assert err[int(15 / dt):, :2].max() < 0.5
+    assert np.abs(f.accel_bias_b).max() < 0.02
+
+
 def test_finds_gyro_and_accel_bias_while_tumbling():
     # GIVEN a slow tumble (all body axes visit the horizontal, so every gyro-bias component
     # shows up as tilt drift the accelerometer sees; the accelerometer bias separates from tilt
