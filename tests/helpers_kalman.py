@@ -14,6 +14,22 @@ M_N = F.mag_field_ned(1.0, math.radians(60.7), math.radians(2.5))
 FIELD = 0.47  # gauss; the filters normalise, any unit works
 
 
+START_Q = F.quat_from_euler(0.2, -0.1, 1.0)  # the static attitude of the 30 deg start tests
+START_ERR_DEG = (20.0, 15.0, 15.0)  # the start's rotation vector error: 29.2 deg
+
+
+def static_start(seconds: float, seed: int, mag_std: float, dt: float = 0.004):
+    """``(dt, q, gyro, accel, mag, q0)`` of the 30 deg start tests: a vehicle at rest at
+    :data:`START_Q` for ``seconds`` with the thesis IMU noise (gyro 1e-5 (rad/s)^2, accel 0.004
+    (m/s^2)^2), an 8 Hz compass of ``mag_std``, and a start ``q0`` :data:`START_ERR_DEG` off."""
+    n = int(seconds / dt)
+    rng = np.random.default_rng(seed)
+    q, gyro, accel, mag = simulate(np.zeros((n, 3)), START_Q, dt, rng, gyro_var=1e-5, accel_var=0.004,
+                                   mag_std=mag_std, mag_every=31)
+    q0 = F.quat_mul(START_Q, F.quat_from_rotvec(np.radians(START_ERR_DEG)))
+    return dt, q, gyro, accel, mag, q0
+
+
 BURST_DT = 0.01
 BURST_Q = F.quat_from_euler(0.05, 0.1, 0.3)  # the static attitude the burst tests hold
 

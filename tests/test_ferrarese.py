@@ -28,7 +28,7 @@ from estimators.ferrarese import (
 from estimators.triad import triad_quat
 from quadsitl import frames as F
 
-from helpers_kalman import north_burst, run, simulate
+from helpers_kalman import north_burst, run, simulate, static_start
 
 SEED = 2014
 P_DEF = FerrareseParams()
@@ -174,16 +174,10 @@ def test_converges_from_30_deg_on_static_data():
     # bias estimate wanders too, since q2 lets it); a 0.005 compass (1.2 deg per sample) gives
     # excursions just above 1 deg, so it is not used here.
     # THEN after 5 s the error stays below 1 deg.
-    dt = 0.004
-    n = int(10 / dt)
-    q_true = F.quat_from_euler(0.2, -0.1, 1.0)
-    rng = np.random.default_rng(SEED)
-    q, gyro, accel, mag = simulate(np.zeros((n, 3)), q_true, dt, rng, gyro_var=1e-5, accel_var=0.004,
-                                   mag_std=0.002, mag_every=31)
-    q0 = F.quat_mul(q_true, F.quat_from_rotvec(np.radians([20.0, 15.0, 15.0])))
+    dt, q, gyro, accel, mag, q0 = static_start(10.0, SEED, mag_std=0.002)
     f = FerrareseFilter(FerrareseParams(init_att_std=0.3 * math.sqrt(NOISE_SCALE)), q0=q0)
     err = np.degrees(F.quat_angle(run(f, gyro, accel, mag, dt), q))
-    assert np.degrees(F.quat_angle(q0, q_true)) > 29.0
+    assert np.degrees(F.quat_angle(q0, q[0])) > 29.0
     assert err[int(5 / dt):].max() < 1.0
 
 

@@ -30,7 +30,7 @@ from estimators.triad import triad_quat
 from quadsitl import frames as F
 
 from helpers_attitude import heading_error, sinusoid_attitude, synth_imu, tilt_error
-from helpers_kalman import north_burst, run, simulate
+from helpers_kalman import north_burst, run, simulate, static_start
 
 SEED = 3296  # Suh's first page
 P_THESIS = SuhParams()  # original tuning, thesis sensor noise (R_a = 0.004, R_g = 1e-5)
@@ -164,14 +164,8 @@ def test_converges_from_30_deg_on_static_data():
     # THEN within 10 s the error is below 1 deg (the accelerometer time constant is ~0.1 s,
     # the compass at 8 Hz with R_m = 1e-3 settles yaw in a few s; steady-state noise-driven
     # error is ~0.1 deg) and stays there.
-    dt = 0.004
-    n = int(15 / dt)
-    q_true = F.quat_from_euler(0.2, -0.1, 1.0)
-    rng = np.random.default_rng(SEED)
-    q, gyro, accel, mag = simulate(np.zeros((n, 3)), q_true, dt, rng, gyro_var=1e-5, accel_var=0.004,
-                                   mag_std=0.005, mag_every=31)
-    q0 = F.quat_mul(q_true, F.quat_from_rotvec(np.radians([20.0, 15.0, 15.0])))
-    assert np.degrees(F.quat_angle(q0, q_true)) > 29.0
+    dt, q, gyro, accel, mag, q0 = static_start(15.0, SEED, mag_std=0.005)
+    assert np.degrees(F.quat_angle(q0, q[0])) > 29.0
     f = SuhFilter(SuhParams(init_att_std_rad=0.6, init_accel_bias_std=0.02), q0=q0)
     est = run(f, gyro, accel, mag, dt)
     err = np.degrees(F.quat_angle(est, q))
@@ -192,13 +186,7 @@ def test_static_policy_takes_back_the_accel_bias_learnt_while_knocked_off():
     # one prior sigma (0.02 m/s^2) of the true zero.
     # (Not every seed reaches the policy: when the first check, 2 s into the rest, finds the
     # walk just under its 5.6 deg threshold, the error stays ~6 deg; docs/kalman_attitude.md 1.10.)
-    dt = 0.004
-    n = int(40 / dt)
-    q_true = F.quat_from_euler(0.2, -0.1, 1.0)
-    rng = np.random.default_rng(SEED)
-    q, gyro, accel, mag = simulate(np.zeros((n, 3)), q_true, dt, rng, gyro_var=1e-5, accel_var=0.004,
-                                   mag_std=0.005, mag_every=31)
-    q0 = F.quat_mul(q_true, F.quat_from_rotvec(np.radians([20.0, 15.0, 15.0])))
+    dt, q, gyro, accel, mag, q0 = static_start(40.0, SEED, mag_std=0.005)
     f = SuhFilter(q0=q0)
     est = run(f, gyro, accel, mag, dt)
     assert f.counters["static_reconverge"] == 1
