@@ -160,6 +160,30 @@ def encode_mission_start(mav: MAVLink, mission_start_s: float, time_usec: int):
                                                      MISSION_START_NAME.encode("ascii"), float(mission_start_s))
 
 
+# ----------------------------------------------------------------------------- the NMEA second's marker
+
+NMEA_SECOND_NAME = "NMEA_B"
+"""NAMED_VALUE_INT the simulator adds to a frame in lock-step when it wrote a GPS second to its
+NMEA serial line (unpaced) just before that frame: the value is the second's byte count. An
+estimator reading that line (`estimate --gps-serial`) waits for the second's GGA + VTG before
+it processes the frame, because a pty delivers a write up to milliseconds later (docs/nmea_serial.md,
+"Lock-step over a pty"). Others ignore it."""
+
+
+def encode_nmea_second(mav: MAVLink, n_bytes: int, time_usec: int):
+    time_usec = _check_time_usec(time_usec)
+    if not (isinstance(n_bytes, int) and 0 < n_bytes < 2**31):
+        raise ValueError(f"n_bytes must be an int in [1, 2^31), got {n_bytes!r}")
+    return dialect.MAVLink_named_value_int_message(time_boot_ms_of_frame(time_usec),
+                                                   NMEA_SECOND_NAME.encode("ascii"), n_bytes)
+
+
+def is_nmea_second(msg) -> bool:
+    """True for the simulator's NMEA second marker (:data:`NMEA_SECOND_NAME`)."""
+    name = msg.name if isinstance(msg.name, str) else msg.name.decode("ascii", "replace")
+    return msg.get_type() == "NAMED_VALUE_INT" and name.split("\0", 1)[0] == NMEA_SECOND_NAME
+
+
 # ----------------------------------------------------------------------------- HIL_GPS
 
 _G = _to("HIL_GPS")

@@ -310,6 +310,8 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
            f"{stats.duplicates} frame(s) sent again and answered from the cache")
     if gps_in is not None:
         msg += f", {gps_in.fixes} NMEA fixes, NMEA errors {dict(gps_in.errors) or 'none'}"
+        if gps_in.late:
+            msg += f", {gps_in.late} announced NMEA seconds late (taken a frame or more after their own)"
         if gps_in.ignored:
             msg += ", sentences not used " + ", ".join(f"{k} {v}" for k, v in gps_in.ignored.most_common())
         if gps_in.advice():

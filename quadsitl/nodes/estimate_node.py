@@ -25,7 +25,14 @@ from quadsitl.frames import ned_to_geodetic, quat_to_euler
 from quadsitl.estimation import ATTITUDE_FILTERS, POSITION_FILTERS, PRIMARY_COMPONENT, EstimatorCore
 
 SYSTEM_ID = 1
-_FRAME_MSGIDS = frozenset((dialect.MAVLINK_MSG_ID_HIL_SENSOR, dialect.MAVLINK_MSG_ID_HIL_GPS))
+_FRAME_MSGIDS = frozenset((dialect.MAVLINK_MSG_ID_HIL_SENSOR, dialect.MAVLINK_MSG_ID_HIL_GPS,
+                           dialect.MAVLINK_MSG_ID_NAMED_VALUE_INT))  # the NMEA second's marker
+
+NMEA_WAIT_S = 1.0
+"""Wall-clock seconds the estimator waits, on a frame whose NMEA second was announced
+(hil.NMEA_SECOND_NAME), for that second's GGA + VTG to come off its serial input; measured pty
+delivery: median 10 us, at most 4.9 ms. A second not complete by then is taken late (counted,
+said once) rather than stopping the flight."""
 
 
 def _wanted(compid: int, msgid: int) -> bool:
@@ -125,12 +132,15 @@ class EstimateNode:
         answer is on its way: it runs the other filters of this frame."""
         sensor = None
         gps_msgs = []
+        nmea_second = False
         for m in msgs:
             t = m.get_type()
             if t == "HIL_SENSOR":
                 sensor = m
             elif t == "HIL_GPS":
                 gps_msgs.append(m)
+            elif t == "NAMED_VALUE_INT" and hil.is_nmea_second(m):
+                nmea_second = True
         if sensor is None:
             return None
         t_us = int(sensor.time_usec)
@@ -145,7 +155,8 @@ class EstimateNode:
             self._deferred = b""  # the previous flight's estimates are not this flight's
         gps = None
         if self.gps_in is not None:
-            gps = self.gps_in.poll(imu.t_s)
+            # a second announced by the simulator is waited for: on the frame it precedes, every run
+            gps = self.gps_in.poll(imu.t_s, wait_s=NMEA_WAIT_S if nmea_second else 0.0)
         else:
             for g in gps_msgs:
                 if int(g.time_usec) == t_us:

@@ -40,6 +40,7 @@ class NmeaGpsInput:
         self.ignored: Counter[str] = Counter()  # well-formed sentences the pairer does not use, by type
         self.fixes = 0  # GGA + VTG pairs, with a position fix or not (a receiver's no-fix seconds count)
         self.bytes = 0
+        self.late = 0  # announced seconds whose pair had not come off the line within the wait
         self.lost: str | None = None  # why the line went away; None while it works
         self.lost_at_s: float | None = None  # the frame time it went away at
         self._warn = warn
@@ -47,18 +48,52 @@ class NmeaGpsInput:
         self._first_poll_at: float | None = None
         self._first_bytes_at: float | None = None
         self._hinted = False
+        self._hint_now = 0.0  # the clock when the last bytes were consumed (the hints' time)
 
-    def poll(self, t_s: float):
+    def poll(self, t_s: float, wait_s: float = 0.0):
         """The newest fix completed by the bytes that arrived since the last call (stamped
-        with the frame time ``t_s``), or None (always None once the line is lost)."""
+        with the frame time ``t_s``), or None (always None once the line is lost).
+
+        ``wait_s`` > 0: the simulator announced that a second precedes this frame (lock-step,
+        hil.NMEA_SECOND_NAME); wait up to that long (wall clock) for a GGA + VTG pair to
+        complete, so that the fix is fused on the frame it belongs to whatever the pty's delivery
+        delay. A pair not complete by then is counted in ``late`` (said once) and taken on a
+        later frame."""
         if self.lost is not None:
             return None
-        try:
-            data = self.reader.read_available()
-        except (SerialLinkError, OSError) as exc:
-            self.lost, self.lost_at_s = str(exc), t_s
-            self._warn(f"GPS serial line lost at {t_s:.3f} s: {exc}; the estimator goes on without GPS")
-            return None
+        fix = None
+        deadline = None
+        while True:
+            try:
+                data = self.reader.read_available()
+            except (SerialLinkError, OSError) as exc:
+                self.lost, self.lost_at_s = str(exc), t_s
+                self._warn(f"GPS serial line lost at {t_s:.3f} s: {exc}; the estimator goes on without GPS")
+                return None
+            got = self._consume(data, t_s)
+            if got is not None:
+                fix = got
+            if fix is not None or wait_s <= 0.0:
+                break
+            now = self._clock()
+            if deadline is None:
+                deadline = now + wait_s
+            elif now >= deadline:
+                self.late += 1
+                if self.late == 1:
+                    self._warn(f"GPS serial: the NMEA second announced for the frame at {t_s:.3f} s had not "
+                               f"arrived after {wait_s:g} s; it is taken on a later frame (counted in the summary)")
+                break
+            wait = getattr(self.reader, "wait_readable", None)
+            if wait is not None:
+                wait(min(deadline - now, 0.05))
+            else:
+                time.sleep(min(deadline - now, 0.001))
+        self._hint()
+        return fix
+
+    def _consume(self, data: bytes, t_s: float):
+        """Parse ``data``; the newest pair it completes, or None."""
         fix = None
         now = self._clock() if not self._hinted and self.fixes == 0 else 0.0
         if self._first_poll_at is None:
@@ -77,6 +112,12 @@ class NmeaGpsInput:
                 if got is not None:
                     fix = got
                     self.fixes += 1
+        self._hint_now = now
+        return fix
+
+    def _hint(self) -> None:
+        """Once: 5 s of bytes without a fix, or of silence, said with what the line carried."""
+        now = self._hint_now
         if not self._hinted and self.fixes == 0:
             if self._first_bytes_at is not None and now - self._first_bytes_at >= NO_FIX_HINT_S:
                 self._hinted = True
@@ -85,7 +126,6 @@ class NmeaGpsInput:
                 self._hinted = True
                 self._warn(f"GPS serial: no byte on {self.path} in {NO_FIX_HINT_S:g} s (is the receiver connected, "
                            f"and sending at this baud rate?)")
-        return fix
 
     def seen(self) -> str:
         """What the line has carried, for a person: GGA and VTG counts, the errors and the

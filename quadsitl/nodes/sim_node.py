@@ -153,7 +153,9 @@ class SimNode:
 
     # --------------------------------------------------------------------------------- frames
 
-    def _encode_frame(self, frame) -> tuple[bytes, list[bytes]]:
+    def _encode_frame(self, frame, nmea_bytes: int = 0) -> tuple[bytes, list[bytes]]:
+        """The frame's datagram and its packets; ``nmea_bytes`` > 0: the GPS second of that many
+        bytes just written to the unpaced NMEA line, announced by its marker."""
         t_us = frame_time_usec(frame.imu.t_s)
         packets = [
             encode(self.mav, hil.encode_hil_sensor(self.mav, frame.imu, frame.mag, frame.baro, t_us, frame.reset))
@@ -161,6 +163,8 @@ class SimNode:
         if frame.gps is not None:
             packets.append(encode(self.mav, hil.encode_hil_gps(self.mav, frame.gps, t_us)))
         packets.append(encode(self.mav, hil.encode_hil_state_quaternion(self.mav, frame.truth, t_us)))
+        if nmea_bytes:
+            packets.append(encode(self.mav, hil.encode_nmea_second(self.mav, nmea_bytes, t_us)))
         if frame.index == 0:
             # where the plan's mission starts, for whoever replays the recording (fly scores from it)
             plan = getattr(self.sim, "plan", None)
@@ -276,11 +280,16 @@ class SimNode:
                 frame = sim.sense()
                 t_us = frame_time_usec(frame.imu.t_s)
                 nav = None
+                nmea_bytes = 0
                 if self.nmea is not None and frame.gps is not None:
-                    # on the line (drained, when unpaced) before the frame it belongs to is sent
-                    self.nmea.on_gps(frame.gps)
+                    # on the line (drained, when unpaced) before the frame it belongs to is sent;
+                    # unpaced, the frame says so: a pty delivers the bytes up to ms later, and a
+                    # reader in lock-step waits for them (hil.NMEA_SECOND_NAME)
+                    data = self.nmea.on_gps(frame.gps)
+                    if not self.nmea.line.paced:
+                        nmea_bytes = len(data)
                 if self.link is not None:
-                    datagram, packets = self._encode_frame(frame)
+                    datagram, packets = self._encode_frame(frame, nmea_bytes)
                     if self.answers is not None:
                         self.answers.sent(frame.index, t_us)
                     self.link.send(datagram)
@@ -295,7 +304,7 @@ class SimNode:
                         if self.control_source == "estimate":
                             nav = self._estimate_of(answer, frame.imu.t_s, sim.origin)
                 elif self.tlog is not None:
-                    _, packets = self._encode_frame(frame)
+                    _, packets = self._encode_frame(frame, nmea_bytes)
                     self._record(t_us, packets)
                 sim.advance(nav)
                 self.stats.frames += 1
