@@ -271,9 +271,18 @@ def test_attitude_error_plot_says_what_runs_off_its_scale(tmp_path):
                           str(tmp_path))
     (fig,) = shim.figs
     texts = [[tx.get_text() for tx in ax.texts] for ax in fig.axes]
+    legends = [[tx.get_text() for tx in ax.get_legend().get_texts()] for ax in fig.axes]
     real_plt.close(fig)
     assert texts[0] == [] and texts[1] == []  # roll, pitch: nothing beyond the scale
     assert texts[2] == ["off scale (peak |error|, deg): dcm 40"]
+    # the legend's RMSE is the scored one, from the mission start: the spike is not in it (to
+    # the 2 printed decimals; over the whole flight the spike would raise it to 8.49)
+    m = t >= 5.0
+    post = float(np.sqrt(np.mean(err["dcm"][m, 2] ** 2)))
+    whole = float(np.sqrt(np.mean(err["dcm"][:, 2] ** 2)))
+    assert f"{post:.2f}" != f"{whole:.2f}"
+    (dcm_yaw,) = [s for s in legends[2] if s.startswith("dcm:")]
+    assert dcm_yaw.startswith(f"dcm: RMSE {post:.2f} (thesis "), dcm_yaw
 
 
 def test_progress_writes_log_lines_when_not_a_terminal():

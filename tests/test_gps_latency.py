@@ -40,19 +40,24 @@ def test_latency_refuses_values_outside_0_to_2_s(bad):
 LATENCY = 0.302  # s: 75.5 frames, so that every epoch falls between two frames
 
 
-def test_a_late_fix_describes_the_truth_of_its_epoch_with_the_same_errors():
-    # GIVEN the same seed with and without a 0.302 s latency (half-way between frames), 250 Hz
-    # frames of a constantly accelerating vehicle. THEN every fix of the late receiver is the
-    # truth at t - 0.302 s plus exactly the errors the prompt receiver adds at t (the draws are
-    # per epoch, so the streams stay aligned): position to |a| dt^2 / 8 = 1.6e-6 m per axis
-    # (linear interpolation of a parabola between frames, plus 1e-7 for the geodetic round
-    # trip), velocity to 1e-12 m/s (linear in t: the interpolation is exact); utc_s is the
-    # epoch's; the fixes come on the same frames.
+@pytest.mark.parametrize("latency, w", [(LATENCY, 0.5), (0.301, 0.75)], ids=["half-frame", "quarter-frame"])
+def test_a_late_fix_describes_the_truth_of_its_epoch_with_the_same_errors(latency, w):
+    # GIVEN the same seed with and without a latency, 250 Hz frames of a constantly accelerating
+    # vehicle. The epoch t - latency lies at fraction w of a frame after the frame before it:
+    # half-way for 0.302 s (75.5 frames), 3/4 for 0.301 s (75.25 frames; half-way, a weight and
+    # its mirror image 1 - w coincide, so only this case sees which side the weight is taken
+    # from). THEN every fix of the late receiver is the truth at t - latency plus exactly the
+    # errors the prompt receiver adds at t (the draws are per epoch, so the streams stay
+    # aligned): position to |a| / 2 w (1 - w) dt^2 per axis (linear interpolation of a parabola
+    # at w: |a| dt^2 / 8 = 1.6e-6 m half-way, 3/32 |a| dt^2 at w = 3/4; plus 1e-7 for the
+    # geodetic round trip; the mirror weight would be off by (1 - 2w) |v| dt, millimetres),
+    # velocity to 1e-12 m/s (linear in t: the interpolation is exact); utc_s is the epoch's; the
+    # fixes come on the same frames.
     dt = 0.004
     a = np.array([0.8, -0.5, 0.1])
-    tol_p = np.abs(a) * dt * dt / 8 + 1e-7
+    tol_p = np.abs(a) / 2 * w * (1 - w) * dt * dt + 1e-7
     out = {}
-    for lat in (0.0, LATENCY):
+    for lat in (0.0, latency):
         gps = Gps(GpsParams(latency_s=lat), ORIGIN, np.random.default_rng(SEED))
         fixes = []
         for k in range(int(6 / dt) + 1):
@@ -61,18 +66,19 @@ def test_a_late_fix_describes_the_truth_of_its_epoch_with_the_same_errors():
             if f is not None:
                 fixes.append((k, t, f))
         out[lat] = fixes
-    assert [k for k, _, _ in out[0.0]] == [k for k, _, _ in out[LATENCY]]
+    assert [k for k, _, _ in out[0.0]] == [k for k, _, _ in out[latency]]
+    assert len(out[0.0]) == 7  # 1 Hz epochs at 0..6 s
     worst = np.zeros(3)
-    for (_, t, f0), (_, _, f1) in zip(out[0.0], out[LATENCY]):
+    for (_, t, f0), (_, _, f1) in zip(out[0.0], out[latency]):
         p0 = geodetic_to_ned(f0.lat_deg, f0.lon_deg, f0.alt_m, ORIGIN)
         p1 = geodetic_to_ned(f1.lat_deg, f1.lon_deg, f1.alt_m, ORIGIN)
-        te = max(t - LATENCY, 0.0)  # the first epoch: the oldest frame seen
+        te = max(t - latency, 0.0)  # the first epoch: the oldest frame seen
         d = np.abs((p1 - _truth(te).p_n) - (p0 - _truth(t).p_n))
         assert np.all(d <= tol_p), (t, d, tol_p)
         worst = np.maximum(worst, d)
-        np.testing.assert_allclose(f1.v_n - _truth(te).v_n, f0.v_n - _truth(t).v_n, atol=1e-12)
+        np.testing.assert_allclose(f1.v_n - _truth(te).v_n, f0.v_n - _truth(t).v_n, rtol=0, atol=1e-12)
         assert f1.t_s == f0.t_s == t
-        assert f1.utc_s == pytest.approx((f0.utc_s - LATENCY) % 86400.0, abs=1e-9)
+        assert f1.utc_s == pytest.approx((f0.utc_s - latency) % 86400.0, abs=1e-9)
     assert worst[0] > 0.5 * tol_p[0]  # the epochs do fall between frames: the bound is reached
 
 

@@ -162,45 +162,6 @@ def test_calibrated_tables_standard_error_is_the_se_of_the_seed_mean():
                 assert s[key + "_se"]["thesis-bias10"][n][a] == pytest.approx(want, rel=1e-12), key
 
 
-def test_attitude_error_legend_rmse_is_from_the_mission_start(tmp_path):
-    # survivor 17: a 40 deg yaw spike before the mission start is not scored: the dcm yaw legend
-    # shows the RMSE over t >= mission_start only (to its 2 printed decimals)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as real_plt
-
-    from quadsitl.commands.report import FILTERS, _plot_attitude_errors
-
-    class KeepFigures:  # plt as the function uses it, keeping each figure for inspection
-        def __init__(self):
-            self.figs = []
-
-        def subplots(self, *a, **k):
-            return real_plt.subplots(*a, **k)
-
-        def close(self, fig):
-            self.figs.append(fig)
-
-    t = np.arange(0.0, 20.0, 0.1)
-    err = {f: np.column_stack([np.sin(t), np.cos(t), 0.5 * np.sin(t)]) for f in FILTERS}
-    err["dcm"] = err["dcm"].copy()
-    err["dcm"][(t > 2) & (t < 3), 2] = 40.0  # before the mission start (5 s): not scored
-    shim = KeepFigures()
-    _plot_attitude_errors(shim, "thesis", {"t_s": t, "mission_start_s": 5.0, "euler_err_deg": err},
-                          str(tmp_path))
-    (fig,) = shim.figs
-    labels = [[ln.get_label() for ln in ax.get_legend().get_lines()] for ax in fig.axes]
-    legend_texts = [[tx.get_text() for tx in ax.get_legend().get_texts()] for ax in fig.axes]
-    real_plt.close(fig)
-    m = t >= 5.0
-    post = float(np.sqrt(np.mean(err["dcm"][m, 2] ** 2)))
-    whole = float(np.sqrt(np.mean(err["dcm"][:, 2] ** 2)))
-    assert f"{post:.2f}" != f"{whole:.2f}"  # the spike moves the whole-flight figure
-    (dcm_yaw,) = [s for s in legend_texts[2] if s.startswith("dcm:")]
-    assert dcm_yaw.startswith(f"dcm: RMSE {post:.2f} (thesis "), (dcm_yaw, labels)
-
-
 # ------------------------------------------------------------------- the thesis's own figures
 
 
