@@ -70,7 +70,13 @@ __all__ = ["progress"]
 class worker_pool:
     """``with worker_pool(n) as pool:`` a ProcessPoolExecutor whose workers are stopped on
     Ctrl-C (the tasks already handed to them would run on, and the exit would wait for them),
-    then the KeyboardInterrupt goes on; the pool is shut down without waiting either way."""
+    then the KeyboardInterrupt goes on. From that first Ctrl-C on, further ones are ignored
+    (:func:`ignore_further_interrupts`): a second one while the workers are being stopped would
+    otherwise interrupt this exit and cost the caller the work it finished. The stopped pool is
+    joined here, while Ctrl-C is ignored: left to the interpreter's exit, that join ran after
+    the command had given the handler back, and a third Ctrl-C there ended the process with a
+    traceback and status -2 instead of 130 (measured, three SIGINTs 10 ms apart). Without a
+    Ctrl-C the pool is shut down without waiting."""
 
     def __init__(self, workers: int):
         from concurrent.futures import ProcessPoolExecutor
@@ -82,8 +88,11 @@ class worker_pool:
 
     def __exit__(self, kind, exc, tb):
         if kind is not None and issubclass(kind, KeyboardInterrupt):
+            ignore_further_interrupts()
             for proc in list(getattr(self.pool, "_processes", {}).values()):
                 proc.terminate()
+            self.pool.shutdown(wait=True, cancel_futures=True)  # the workers are gone: quick
+            return False
         self.pool.shutdown(wait=False, cancel_futures=True)
         return False
 
@@ -95,6 +104,8 @@ def ignore_further_interrupts() -> None:
     that goes on (a test runner) must not keep SIGINT ignored, nor hand that to its children."""
     import signal
 
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        return  # already ignored (by an earlier call, or by the parent): the restore is in place
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     ctx = click.get_current_context(silent=True)
     if ctx is not None and previous is not None:  # None: a handler from C, which cannot be put back

@@ -453,6 +453,38 @@ def test_a_command_interrupted_once_gives_back_the_interrupt_handler(tmp_path, m
     assert signal.getsignal(signal.SIGINT) is before
 
 
+def test_worker_pool_ignores_a_second_ctrl_c_while_it_stops_its_workers():
+    # the first Ctrl-C reaches the pool's exit, which stops the workers before the command's own
+    # except clause runs: a second Ctrl-C in that moment used to interrupt the exit and cost the
+    # finished work (session 12's left-alone item). From the first one on, SIGINT is ignored, and
+    # the handler in force before comes back when the command ends.
+    import signal
+
+    import click
+
+    from quadsitl.progress import ignore_further_interrupts, worker_pool
+
+    seen = []
+
+    @click.command()
+    def probe():
+        try:
+            with worker_pool(1) as pool:
+                pool.submit(abs, -1).result()
+                raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            seen.append(signal.getsignal(signal.SIGINT))  # as the pool's exit left it
+            ignore_further_interrupts()  # the commands call it again: harmless
+            seen.append(signal.getsignal(signal.SIGINT))
+
+    before = signal.getsignal(signal.SIGINT)
+    assert before is not signal.SIG_IGN
+    r = CliRunner().invoke(probe, [])
+    assert r.exit_code == 0, r.output
+    assert seen == [signal.SIG_IGN, signal.SIG_IGN]
+    assert signal.getsignal(signal.SIGINT) is before
+
+
 def test_broad_refuses_trials_without_any_motion_phase_before_work(tmp_path, monkeypatch):
     # no trial has a motion phase with an optical reference at all: nothing can be scored, so
     # nothing runs (until the session-12 review, every filter ran and the command exited 1)
