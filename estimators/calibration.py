@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from estimators.base import MAX_ABS_SAMPLE, finite_sample
+from estimators.base import MAX_ABS_SAMPLE, check_nonneg, check_positive, finite_sample
 from quadsitl.frames import GRAVITY
 
 
@@ -125,8 +125,7 @@ class MagOffsetLearner:
         if not (math.isfinite(gain) and 0.0 < gain <= 1.0):
             raise ValueError(f"gain must be in (0, 1], got {gain!r}")
         for name, v in (("max_change", max_change), ("min_diff", min_diff)):
-            if not (math.isfinite(v) and v > 0.0):
-                raise ValueError(f"{name} must be a finite number > 0 (unit of the readings), got {v!r}")
+            check_positive(name, v, "(unit of the readings)")
         self.history_size = history_size
         self.gain = gain
         self.max_change = max_change
@@ -239,16 +238,10 @@ class CrassidisMagCalibrator:
         process_std: float = 0.0,
         gate_sigma: float = 6.0,
     ):
-        for name, v in (("field_norm", field_norm), ("noise_std", noise_std), ("gate_sigma", gate_sigma), ("p0_soft_iron", p0_soft_iron)):
-            if not (math.isfinite(v) and v > 0.0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        if not (math.isfinite(process_std) and process_std >= 0.0):
-            raise ValueError(f"process_std must be a finite number >= 0, got {process_std!r}")
-        if p0_bias is not None and not (0.0 < p0_bias <= MAX_ABS_SAMPLE):
-            raise ValueError(f"p0_bias must be a number in (0, {MAX_ABS_SAMPLE:g}] (unit of the readings) or None, "
-                             f"got {p0_bias!r}")
-        if not field_norm <= MAX_ABS_SAMPLE:
-            raise ValueError(f"field_norm must be at most {MAX_ABS_SAMPLE:g}, got {field_norm!r}")
+        for name, v in (("field_norm", field_norm), ("noise_std", noise_std), ("gate_sigma", gate_sigma),
+                        ("p0_soft_iron", p0_soft_iron)) + ((("p0_bias", p0_bias),) if p0_bias is not None else ()):
+            check_positive(name, v, "")
+        check_nonneg("process_std", process_std, "")
         self.field_norm = float(field_norm)
         self._s = 1.0 / self.field_norm
         self._sigma2 = (noise_std * self._s) ** 2  # per-axis noise variance, units of |H|^2

@@ -363,13 +363,14 @@ class EstimatorCore:
                 # the EKF scales everything by |H|: carry its estimate over to the IGRF norm
                 self.mag_calibrator = self._crassidis(cal.bias_b, cal.soft_iron_D, self._mag_p0_bias)
         v = np.asarray(fix.v_n, dtype=float)
-        if self._gps_prev is not None and v.shape == (3,) and usable3(v):
+        usable_v = v.shape == (3,) and usable3(v)
+        if self._gps_prev is not None and usable_v:
             t0, v0 = self._gps_prev
             dt = fix.t_s - t0
             if 0.0 < dt <= 5.0:
                 self._accel_ref_n = (v - v0) / dt
                 self._accel_ref_fresh = True
-        if v.shape == (3,) and usable3(v):
+        if usable_v:
             self._gps_prev = (fix.t_s, v)
 
     def _crassidis(self, bias0=None, soft_iron0=None, p0_bias=MAG_P0_BIAS_T) -> CrassidisMagCalibrator:

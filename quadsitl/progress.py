@@ -73,10 +73,11 @@ class worker_pool:
     then the KeyboardInterrupt goes on. From that first Ctrl-C on, further ones are ignored
     (:func:`ignore_further_interrupts`): a second one while the workers are being stopped would
     otherwise interrupt this exit and cost the caller the work it finished. The stopped pool is
-    joined here, while Ctrl-C is ignored: left to the interpreter's exit, that join ran after
-    the command had given the handler back, and a third Ctrl-C there ended the process with a
-    traceback and status -2 instead of 130 (measured, three SIGINTs 10 ms apart). Without a
-    Ctrl-C the pool is shut down without waiting."""
+    joined here, while Ctrl-C is ignored, not at the interpreter's exit (after the command has
+    given the handler back), where a late Ctrl-C printed a traceback. Still not understood:
+    three SIGINTs 10 ms apart end the process with status -2 instead of 130, after the tables
+    are printed (1 ms or 100 ms apart: 130; measured on ``report --seeds 3``, session 13).
+    Without a Ctrl-C the pool is shut down without waiting."""
 
     def __init__(self, workers: int):
         from concurrent.futures import ProcessPoolExecutor
