@@ -138,7 +138,9 @@ def stop_on_sigint(node, hits: list):
     """While inside: Ctrl-C asks ``node`` (a SimNode) to stop after the frame in hand (a flag,
     checked every frame, so it cannot be lost inside a library call that swallows
     KeyboardInterrupt: pymavlink has bare excepts) and appends to ``hits``; a second Ctrl-C
-    interrupts at once. Outside the main thread it does nothing."""
+    interrupts at once (KeyboardInterrupt: the caller scores what was flown). After a Ctrl-C,
+    further ones are ignored from the exit on, while the caller closes its links and prints
+    (quadsitl.progress.ignore_further_interrupts). Outside the main thread it does nothing."""
     import signal
     import threading
 
@@ -154,7 +156,11 @@ def stop_on_sigint(node, hits: list):
     try:
         yield
     finally:
-        if old is not None:
+        if old is not None and hits:  # stopped by Ctrl-C: further ones must not cost the scores
+            from quadsitl.progress import ignore_further_interrupts
+
+            ignore_further_interrupts(previous=old)
+        elif old is not None:
             signal.signal(signal.SIGINT, old)
 
 
@@ -427,5 +433,15 @@ def _add_commands() -> None:
 
 _add_commands()
 
-if __name__ == "__main__":  # pragma: no cover
+def entry():
+    """The console program ``quadsitl`` (and ``python -m quadsitl.cli``): the command group in a
+    process that ends with the command, so that a Ctrl-C ignored after the first one stays
+    ignored to the process's exit (quadsitl.progress.RESTORE_SIGINT_ON_CLOSE)."""
+    from quadsitl import progress
+
+    progress.RESTORE_SIGINT_ON_CLOSE = False
     main()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    entry()

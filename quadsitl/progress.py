@@ -74,9 +74,7 @@ class worker_pool:
     (:func:`ignore_further_interrupts`): a second one while the workers are being stopped would
     otherwise interrupt this exit and cost the caller the work it finished. The stopped pool is
     joined here, while Ctrl-C is ignored, not at the interpreter's exit (after the command has
-    given the handler back), where a late Ctrl-C printed a traceback. Still not understood:
-    three SIGINTs 10 ms apart end the process with status -2 instead of 130, after the tables
-    are printed (1 ms or 100 ms apart: 130; measured on ``report --seeds 3``, session 13).
+    given the handler back), where a late Ctrl-C printed a traceback.
     Without a Ctrl-C the pool is shut down without waiting."""
 
     def __init__(self, workers: int):
@@ -98,16 +96,27 @@ class worker_pool:
         return False
 
 
-def ignore_further_interrupts() -> None:
+#: False in the console program (``quadsitl.cli.entry``), which ends with the command: there the
+#: ignored SIGINT is kept to the process's exit. The interpreter's finalisation puts a Python
+#: handler back to the default action (SIG_DFL) but leaves SIG_IGN alone, so a Ctrl-C arriving
+#: after the handler had come back killed the process by the signal (status -2 instead of 130:
+#: session 13's "three SIGINTs 10 ms apart").
+RESTORE_SIGINT_ON_CLOSE = True
+
+
+def ignore_further_interrupts(previous=None) -> None:
     """After a first Ctrl-C, while the finished work is printed: a second one (an impatient
-    user, or a wrapper passing the signal on) must not cost it. The handler in force before
-    comes back when the running click command ends (its context closes, on any exit): a process
-    that goes on (a test runner) must not keep SIGINT ignored, nor hand that to its children."""
+    user, or a wrapper passing the signal on) must not cost it. In a process that goes on after
+    the command (a test runner, a program calling ``main``) the handler in force before (or
+    ``previous``, when the caller had replaced it) comes back when the running click command
+    ends (its context closes, on any exit): it must not keep SIGINT ignored, nor hand that to
+    its children. The console program keeps it ignored to its exit (RESTORE_SIGINT_ON_CLOSE)."""
     import signal
 
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         return  # already ignored (by an earlier call, or by the parent): the restore is in place
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = before if previous is None else previous
     ctx = click.get_current_context(silent=True)
-    if ctx is not None and previous is not None:  # None: a handler from C, which cannot be put back
+    if RESTORE_SIGINT_ON_CLOSE and ctx is not None and previous is not None:  # None: a C handler
         ctx.call_on_close(lambda: signal.signal(signal.SIGINT, previous))

@@ -295,6 +295,9 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
     try:
         stats = node.run(idle_exit_s=idle_exit)
     except KeyboardInterrupt:
+        from quadsitl.progress import ignore_further_interrupts
+
+        ignore_further_interrupts()  # a second Ctrl-C must not cut the tlogs' close short
         stats = node.stats
     finally:
         if tlog is not None:

@@ -171,8 +171,11 @@ def fly_once(sc, attitude, position, declination, gps_accel, control_source, spe
         sim = Simulation(sc)
         node = SimNode(sim, link=link, tlog=tlog, lockstep=True, speed=speed, wait_s=wait_s,
                        control_source=control_source, record_answers=True, progress=progress, nmea=nmea)
-        with stop_on_sigint(node, hits):
-            stats = node.run()
+        try:
+            with stop_on_sigint(node, hits):
+                stats = node.run()
+        except KeyboardInterrupt:  # a second Ctrl-C: at once, inside the frame in hand
+            stats = node.stats
     finally:
         if link is not None:
             link.close()

@@ -135,6 +135,9 @@ def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, 
             sim.advance()
         out.close(linger_s)
     except KeyboardInterrupt:
+        from quadsitl.progress import ignore_further_interrupts
+
+        ignore_further_interrupts()  # a second Ctrl-C must not cut the log's close short
         interrupted = True
         out.close()
     except SerialLinkError as exc:

@@ -100,7 +100,7 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
         done = sum(1 for k in data["trials"] if not k["key"].startswith("ref/"))
     n_methods = 2 if method == "both" else 1
     total = trials * n_methods
-    from quadsitl.progress import progress as progress_bar
+    from quadsitl.progress import ignore_further_interrupts, progress as progress_bar
 
     bar = progress_bar(total, f"tune {filter_name}", show_eta=True, show_pos=True, item_show_func=lambda s: s)
     state = {"best": None}
@@ -136,6 +136,7 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
         close()
         sys.exit(3)
     except KeyboardInterrupt:
+        ignore_further_interrupts()  # at once: a second Ctrl-C must not cost the results file
         if _stamp() is not None and (resume or _stamp() != before):
             click.echo(f"\nquadsitl tune: interrupted; trials so far kept in {cfg.results_path} "
                        "(--resume to continue)", err=True)
@@ -152,6 +153,7 @@ def command(filter_name, trials, workers, seed, out_dir, as_json, executor, resu
         try:
             summary["plots"] = tune.plot_landscape(cfg, summary)
         except KeyboardInterrupt:
+            ignore_further_interrupts()
             click.echo(f"\nquadsitl tune: interrupted while plotting; the results are complete in "
                        f"{cfg.results_path} and {out_dir}/{summary['best_params_file']}", err=True)
             sys.exit(130)
