@@ -72,6 +72,10 @@ class FlightResult:
     gps_v_n: np.ndarray | None = None
     gps_true_p_n: np.ndarray | None = None
     gps_true_v_n: np.ndarray | None = None
+    # when the position filter refused a GPS fix (its innovation gate) and when repeated refusals
+    # reset it onto the fix (s): what a jump in its estimate is
+    gps_rejected_t_s: np.ndarray = field(default_factory=lambda: np.empty(0))
+    gps_reset_t_s: np.ndarray = field(default_factory=lambda: np.empty(0))
 
 
 def record_flight(scenario) -> Recording:
@@ -96,6 +100,8 @@ class _Collector:
         self.p = np.full((n, 3), np.nan)
         self.v = np.full((n, 3), np.nan)
         self.gps = []  # (frame index, fix)
+        self.events = {"gps_rejected": [], "gps_reset": []}  # frame indices where the counter rose
+        self._counts = {k: 0 for k in self.events}
 
     def step(self, i: int, frame):
         out = self.core.process(frame.imu, frame.mag, frame.baro, frame.gps)
@@ -109,6 +115,12 @@ class _Collector:
         self.v[i] = out.v_n
         if frame.gps is not None and frame.gps.fix_type >= 3:
             self.gps.append((i, frame.gps))
+        counters = getattr(self.core.position, "counters", None)
+        if counters:
+            for k, seen in self._counts.items():
+                if counters.get(k, 0) > seen:
+                    self.events[k].append(i)
+                    self._counts[k] = counters[k]
         return out
 
 
@@ -137,6 +149,8 @@ def _finish(col: _Collector, scenario, truth: dict, mission_start_s: float) -> F
         position_filter=col.core.config.position, gps_t_s=gps_t, gps_p_n=gps_p, gps_v_n=gps_v,
         gps_true_p_n=truth["p_n"][idx] if len(idx) else np.empty((0, 3)),
         gps_true_v_n=truth["v_n"][idx] if len(idx) else np.empty((0, 3)),
+        gps_rejected_t_s=np.asarray(truth["t_s"])[np.array(col.events["gps_rejected"], dtype=int)],
+        gps_reset_t_s=np.asarray(truth["t_s"])[np.array(col.events["gps_reset"], dtype=int)],
     )
 
 

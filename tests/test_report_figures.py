@@ -226,3 +226,96 @@ def test_suh_table_3_1_and_position_table_3_4_match_thesis_md():
             assert got == [float(c) for c in cells[1:]], line
             seen += 1
     assert seen == 3  # bound: all three method rows found
+
+
+def test_position_figure_marks_the_kalman_filters_refused_fixes_and_its_reset(tmp_path):
+    # GIVEN a short thesis flight whose fixes at 14-18 s are moved 100 m north (a GPS glitch:
+    # far outside the gate), WHEN it is replayed, THEN the result names exactly those fixes as
+    # refused and the fifth (max_gps_rejects in a row) as the reset onto the fix, and the
+    # position figure says so in its title (session 14: a jump in the bias x10 figure nobody
+    # could explain from the figure itself)
+    import dataclasses
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as real_plt
+
+    from estimators.position_kalman import Params
+    from quadsitl import evaluation as ev
+    from quadsitl.commands.report import FILTERS, _decimate, make_plots
+    from quadsitl.estimation import CoreConfig
+    from sitl.scenario import load_scenario
+
+    assert Params().max_gps_rejects == 5  # the five glitched fixes below make one reset
+    rec = ev.record_flight(load_scenario("thesis").replace(duration_s=20.0, seed=3))
+    glitched = []
+    frames = []
+    for f in rec.frames:
+        if f.gps is not None and 13.5 < f.gps.t_s < 18.5:
+            glitched.append(f.gps.t_s)
+            f = dataclasses.replace(f, gps=dataclasses.replace(f.gps, lat_deg=f.gps.lat_deg + 100.0 / 111_320.0))
+        frames.append(f)
+    assert len(glitched) == 5
+    res = ev.replay(ev.Recording(rec.scenario, frames, rec.truth, rec.mission_start_s),
+                    CoreConfig(attitude=FILTERS, position="kalman"))  # every filter: the figures draw all
+    clean = ev.replay(rec, CoreConfig(attitude=("dcm",), position="kalman"))
+    assert len(clean.gps_rejected_t_s) == 0 and len(clean.gps_reset_t_s) == 0
+    # the times are the frames' at which each glitched fix arrived (within one frame of its stamp)
+    assert np.allclose(res.gps_rejected_t_s[:5], glitched, atol=0.0041), res.gps_rejected_t_s
+    assert np.allclose(res.gps_reset_t_s[:1], glitched[-1:], atol=0.0041), res.gps_reset_t_s
+
+    d = _decimate(res, 10)
+    d["p_ardupilot"], d["v_ardupilot"] = res.p_est[::10], res.v_est[::10]
+    figs = []
+    mp = pytest.MonkeyPatch()
+    mp.setattr(real_plt, "close", lambda fig: figs.append(fig))
+    try:
+        make_plots({"thesis": d}, str(tmp_path))
+    finally:
+        mp.undo()
+    (pos,) = [f for f in figs if f._suptitle.get_text().startswith("thesis: position")]
+    title = pos._suptitle.get_text()
+    n_rej, n_rst = len(res.gps_rejected_t_s), len(res.gps_reset_t_s)
+    assert f"{n_rej} GPS fix(es) refused" in title and f"{n_rst} reset(s)" in title, title
+    labels = [t.get_text() for t in pos.axes[0].get_legend().get_texts()]
+    assert "fix refused (Kalman gate)" in labels and "Kalman reset onto the fix" in labels
+    for f in figs:
+        real_plt.close(f)
+
+
+def test_report_text_columns_are_roll_pitch_yaw_and_bias10_has_no_thesis_position_column():
+    # the printed tables list roll, pitch, yaw (as fly, replay and the targets do), each value
+    # under its own header, ours left of "|" and the thesis's right; table 3.4 sets the thesis's
+    # figures beside the nominal run only (the thesis has one position table); a one-seed miss
+    # says by how much
+    from quadsitl.commands.report import FILTERS, PAXES, SCENARIOS, THESIS_ATT, THESIS_POS, render_text
+
+    att = {sc: {f: {"roll": 0.11 + i, "pitch": 0.22 + i, "yaw": 0.33 + i} for i, f in enumerate(FILTERS)}
+           for sc in SCENARIOS}
+    pos = {m: {"north": 1.0 + k, "east": 1.5 + k, "down": 1.25 + k} for k, m in enumerate(("gps", "ardupilot", "kalman"))}
+    vel = {m: {a: 0.5 for a in PAXES} for m in ("ardupilot", "kalman")}
+    summary = {"seeds": 1, "duration_s": 250.0, "attitude_rmse_deg": att, "position_rmse_m": {sc: pos for sc in SCENARIOS},
+               "velocity_rmse_mps": {sc: vel for sc in SCENARIOS}}
+    lines = render_text(summary).splitlines()
+    head = [i for i, ln in enumerate(lines) if ln.startswith("filter ")]
+    assert len(head) == 2  # the one table in the summary, both scenarios
+    for i, sc in zip(head, SCENARIOS):
+        assert lines[i].split() == ["filter", "roll", "pitch", "yaw", "|", "roll", "pitch", "yaw"]
+        assert ("table 3.2" if sc == "thesis" else "table 3.3") in lines[i - 1] and sc in lines[i - 1]
+        for k, f in enumerate(FILTERS):
+            cells = lines[i + 1 + k].split()
+            r = THESIS_ATT[sc][f]
+            assert cells[0] == f
+            assert [float(c) for c in cells[1:4]] == [round(att[sc][f][a], 3) for a in ("roll", "pitch", "yaw")]
+            assert cells[4] == "|"
+            assert [float(c) for c in cells[5:8]] == [round(r[a], 3) for a in ("roll", "pitch", "yaw")]
+    p = [i for i, ln in enumerate(lines) if ln.startswith("method ")]
+    assert len(p) == 2
+    assert lines[p[0]].split() == ["method", "north", "east", "down", "|", "north", "east", "down"]
+    assert lines[p[1]].split() == ["method", "north", "east", "down"]  # bias x10: no thesis column
+    assert "no bias x10 position table" in lines[p[1] - 1]
+    assert [float(c) for c in lines[p[0] + 3].split()[5:]] == [THESIS_POS["kalman"][a] for a in PAXES]
+    # DCM's nominal pitch 0.22 meets 0.857; Ferrarese's roll 3.11 misses 1.158 by 1.952
+    (ferr,) = [ln for ln in lines if "thesis         ferrarese " in ln and "MISSED" in ln]
+    assert "roll 3.110 > 1.158 (by 1.952)" in ferr, ferr

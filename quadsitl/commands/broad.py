@@ -157,8 +157,9 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
 
 
 def plot_rmse(s: dict, out_dir) -> str:
-    """Grouped bars: total RMSE per trial (log scale) of our filters and BROAD's published
-    Madgwick / Mahony, the means last.  Returns the path written."""
+    """Total RMSE per trial (markers on a log scale: the trials span 1-50 deg) of our filters
+    (filled) and BROAD's published Madgwick / Mahony (hollow), the means last.  Returns the path
+    written."""
     import os
     import textwrap
 
@@ -184,20 +185,28 @@ def plot_rmse(s: dict, out_dir) -> str:
     labels = [textwrap.fill(t.replace("_", " "), 22) for t in trials] + ["MEAN"]
     v = np.array(rows)
     x = np.arange(len(labels))
-    w = 0.8 / len(cols)
+    w = 0.7 / len(cols)
     fig, ax = plt.subplots(figsize=(12, 5.5))
+    # markers, not bars: on a log axis a bar's length means nothing (it starts at an arbitrary floor)
+    shapes = "osD^vP"
     for j, c in enumerate(cols):
-        lab = ("BROAD's " + c[6:] + " (published)") if c.startswith("broad_") else c
-        ax.bar(x + (j - (len(cols) - 1) / 2) * w, v[:, j], w, label=lab,
-               hatch="//" if c.startswith("broad_") else None, alpha=0.9)
+        ours = not c.startswith("broad_")
+        lab = c if ours else "BROAD's " + c[6:] + " (published)"
+        ax.plot(x + (j - (len(cols) - 1) / 2) * w, v[:, j], shapes[j % len(shapes)], ms=6, label=lab,
+                mfc=None if ours else "none", mew=1.4, ls="none")
+    for k in range(len(labels) - 1):  # separate the trials
+        ax.axvline(k + 0.5, color="0.85", lw=0.6)
     ax.set_yscale("log")
+    ticks = [t for t in (0.5, 1, 2, 3, 5, 10, 20, 30, 50, 100) if np.nanmin(v) / 1.5 <= t <= np.nanmax(v) * 1.5]
+    ax.set_yticks(ticks, [f"{t:g}" for t in ticks])
+    ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_ylabel("total RMSE, deg (BROAD's metric, motion phase)")
     ax.set_xticks(x, labels, rotation=40, ha="right", fontsize=7)
     src = s.get("params_files") or {}
     ax.set_title("BROAD: our filters beside BROAD's published one-set-for-all-trials results"
                  + (f"\nparameters: {', '.join(f'{n} from {os.path.basename(f)}' for n, f in src.items())}" if src
                     else "\nparameters: each filter's defaults (Madgwick zeta 0)")
-                 + (f"\nours over the first {s['samples']} samples; BROAD's bars are whole trials: not a like-for-like "
+                 + (f"\nours over the first {s['samples']} samples; BROAD's figures are whole trials: not a like-for-like "
                     "comparison (the target is not assessed)" if s.get("samples") else ""), fontsize=10)
     ax.grid(axis="y", which="both", alpha=0.3)
     ax.legend(fontsize=8, ncol=3)

@@ -73,6 +73,7 @@ def _decimate(res, step):
         "p_kalman": res.p_est[::step], "v_kalman": res.v_est[::step],
         "gps_t_s": res.gps_t_s, "gps_p_n": res.gps_p_n, "gps_v_n": res.gps_v_n,
         "mission_start_s": res.mission_start_s,
+        "gps_rejected_t_s": res.gps_rejected_t_s, "gps_reset_t_s": res.gps_reset_t_s,
     }
 
 
@@ -158,8 +159,10 @@ def _f(v, w=7, p=3):
     return f"{v:{w}.{p}f}" if v is not None else " " * (w - 1) + "-"
 
 
+SCENARIO_LABELS = {"thesis": "thesis: nominal residual biases, thesis table 3.2",
+                   "thesis-bias10": "thesis-bias10: residual biases x10, thesis table 3.3"}
 ATTITUDE_TABLES = (
-    ("attitude_rmse_deg", "Attitude RMSE, deg (ours | thesis table 3.2/3.3), no GPS acceleration"),
+    ("attitude_rmse_deg", "Attitude RMSE, deg (ours | thesis), no GPS acceleration"),
     ("attitude_rmse_deg_gps_accel", "Attitude RMSE, deg, WITH the GPS-acceleration correction "
      "(ours | thesis, which had none)"),
     ("attitude_rmse_deg_calibrated", "Attitude RMSE, deg, pre-flight calibrated (compass dance + gyro at rest), "
@@ -172,9 +175,10 @@ TARGET_TAGS = {"attitude_rmse_deg": "", "attitude_rmse_deg_gps_accel": "+gps",
 
 
 def _by_se(miss: float, se) -> str:
-    """How far a miss is in standard errors of the seed mean (the thesis's figure is taken as
-    exact): under about 2 the seeds cannot tell the mean from the target."""
-    return f" (by {miss:.3f} = {miss / se:.1f} SE)" if se else ""
+    """How far a miss is, and in standard errors of the seed mean when there is one (the
+    thesis's figure is taken as exact): under about 2 the seeds cannot tell the mean from the
+    target. One seed has no scatter: the miss alone."""
+    return f" (by {miss:.3f} = {miss / se:.1f} SE)" if se else f" (by {miss:.3f})"
 
 
 def _targets(summary: dict) -> list:
@@ -197,7 +201,8 @@ def _targets(summary: dict) -> list:
         pos = summary["position_rmse_m"][sc]
         ratio = {a: pos["kalman"][a] / pos["gps"][a] for a in PAXES}
         bad = [a for a in PAXES if ratio[a] > KALMAN_VS_GPS]
-        lines.append((not bad, f"{sc:14s} kalman position <= {KALMAN_VS_GPS} x GPS alone per axis: "
+        lines.append((not bad, f"{sc:14s} kalman position <= {KALMAN_VS_GPS} x GPS alone per axis (the issue's "
+                      "criterion): "
                       + ("MET" if not bad else "MISSED") + " ("
                       + ", ".join(f"{a} {pos['kalman'][a]:.2f}/{pos['gps'][a]:.2f} = {ratio[a]:.2f}" for a in PAXES)
                       + ")"))
@@ -226,23 +231,26 @@ def render_text(summary: dict) -> str:
         out.append(f"filter parameters: --tuning {fp['tuning']}"
                    + (f", --params {' '.join(fp['params_files'])}" if fp["params_files"] else "")
                    + (f" (changed from the defaults: {ch})" if ch else " (every filter's defaults)"))
-    out.append("the thesis's tables (first two) leave the residual biases to the filters; the calibrated "
-               "tables are the vehicle as flown (pre-flight calibrations)")
+    out.append("the first two attitude tables are the thesis's setting (the residual biases left to the filters); "
+               "the calibrated ones are the vehicle as flown (pre-flight calibrations)")
+    out.append("columns roll, pitch, yaw everywhere (the thesis's tables list pitch, roll, yaw); "
+               "ours left of |, the thesis's right")
     for key, title in ATTITUDE_TABLES:
         for sc in SCENARIOS:
             if sc not in summary.get(key, {}):
                 continue
             out.append("")
-            out.append(f"{title} - {sc}")
-            out.append(f"{'filter':10s} {'pitch':>7s} {'roll':>7s} {'yaw':>7s} | {'pitch':>7s} {'roll':>7s} {'yaw':>7s}")
+            out.append(f"{title} - {SCENARIO_LABELS[sc]}")
+            out.append(f"{'filter':10s} " + " ".join(f"{a:>7s}" for a in AXES) + " | "
+                       + " ".join(f"{a:>7s}" for a in AXES))
             for f in FILTERS:
                 g = summary[key][sc][f]
                 r = THESIS_ATT[sc][f]
-                out.append(f"{f:10s} " + " ".join(_f(g[a]) for a in ("pitch", "roll", "yaw")) + " | "
-                           + " ".join(_f(r[a]) for a in ("pitch", "roll", "yaw")))
+                out.append(f"{f:10s} " + " ".join(_f(g[a]) for a in AXES) + " | " + " ".join(_f(r[a]) for a in AXES))
     if summary.get("suh_table_3_1"):
         out.append("")
-        out.append("Table 3.1, Suh original vs Monte Carlo tuning (thesis scenario; x,y,z = roll,pitch,yaw)")
+        out.append("Table 3.1, Suh original vs Monte Carlo tuning (thesis scenario; x,y,z = roll,pitch,yaw, deg; "
+                   "bias RMSE b_acc m/s^2, b_gyro rad/s; cost eq. 3.21)")
         out.append(f"{'tuning':18s} {'x':>7s} {'y':>7s} {'z':>7s} {'b_acc':>8s} {'b_gyro':>8s} {'cost':>7s}")
         for k in ("original", "monte_carlo"):
             for label, row in (("ours", summary["suh_table_3_1"][k]), ("thesis", THESIS_SUH[k])):
@@ -253,14 +261,24 @@ def render_text(summary: dict) -> str:
         if sc not in summary["position_rmse_m"]:
             continue
         out.append("")
-        out.append(f"Table 3.4, position RMSE, m (ours | thesis) - {sc}")
-        out.append(f"{'method':10s} {'north':>7s} {'east':>7s} {'down':>7s} | {'north':>7s} {'east':>7s} {'down':>7s}")
+        # the thesis has one table 3.4, of its nominal run: no thesis column beside bias x10
+        nominal = sc == "thesis"
+        out.append(f"Table 3.4, position RMSE, m (ours" + (" | thesis" if nominal else "; the thesis has no "
+                   "bias x10 position table") + f") - {SCENARIO_LABELS[sc].split(',')[0]}")
+        out.append(f"{'method':10s} " + " ".join(f"{a:>7s}" for a in PAXES)
+                   + (" | " + " ".join(f"{a:>7s}" for a in PAXES) if nominal else ""))
         for m in ("gps", "ardupilot", "kalman"):
             g = summary["position_rmse_m"][sc][m]
-            r = THESIS_POS[m]
-            out.append(f"{m:10s} " + " ".join(_f(g[a]) for a in PAXES) + " | " + " ".join(_f(r[a]) for a in PAXES))
+            out.append(f"{m:10s} " + " ".join(_f(g[a]) for a in PAXES)
+                       + (" | " + " ".join(_f(THESIS_POS[m][a]) for a in PAXES) if nominal else ""))
+        vel = summary.get("velocity_rmse_mps", {}).get(sc)
+        if vel:
+            out.append("velocity RMSE, m/s (not in the thesis): "
+                       + "; ".join(f"{m} " + " / ".join(f"{vel[m][a]:.3f}" for a in PAXES) for m in vel)
+                       + " (north / east / down)")
     out.append("")
-    out.append("Targets")
+    out.append("Targets (tags: +gps = with the GPS-acceleration correction of the gravity reference; "
+               "+cal = the pre-flight calibrations)")
     for ok, line in _targets(summary):
         out.append(("  [met]    " if ok else "  [missed] ") + line)
     return "\n".join(out)
@@ -342,15 +360,20 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
             for j, a in enumerate(PAXES):
                 ax = axs[j]
                 ax.plot(d["gps_t_s"], d[f"gps_{kind}_n"][:, j], ".", color="tab:green", ms=3, label="GPS alone")
-                ax.plot(t, d[f"{kind}_true"][:, j], "k-", lw=1.2, label="true")
                 ax.plot(t, d[f"{kind}_ardupilot"][:, j], "-", color="tab:orange", lw=0.8, label="ArduPilot-style")
                 ax.plot(t, d[f"{kind}_kalman"][:, j], "-", color="tab:blue", lw=0.8, label="Kalman")
+                # the truth on top, thin enough to show what lies under it
+                ax.plot(t, d[f"{kind}_true"][:, j], "k-", lw=0.9, alpha=0.8, label="true", zorder=3)
+                ax.axvline(d["mission_start_s"], color="0.6", lw=0.6)
+                _mark_gps_events(ax, d)
                 ax.set_ylabel(f"{a}, {unit}")
                 ax.grid(alpha=0.3)
-                ax.legend(loc="upper right", fontsize=7, ncol=4)
+                ax.legend(loc="best", fontsize=7, ncol=3, framealpha=0.6)
             axs[-1].set_xlabel("t, s")
             name = "position" if kind == "p" else "velocity"
-            fig.suptitle(f"{sc}: {name} true vs estimated vs GPS (cf. thesis figs 3.19-3.22)")
+            events = _gps_events_note(d)
+            fig.suptitle(f"{sc}: {name} true vs estimated vs GPS (cf. thesis figs 3.19-3.22); grey line: mission "
+                         "start" + (f"\n{events}" if events else ""))
             fig.tight_layout()
             p = os.path.join(out_dir, f"{name}_{sc}.png")
             fig.savefig(p, dpi=80)
@@ -358,6 +381,31 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
             paths.append(p)
     _ = np
     return paths
+
+
+def _mark_gps_events(ax, d: dict) -> None:
+    """The Kalman filter's refused GPS fixes (red ticks at the panel's foot) and its resets onto
+    the fix after repeated refusals (red dashed lines): where its estimate jumps, and why."""
+    rej, rst = d.get("gps_rejected_t_s", ()), d.get("gps_reset_t_s", ())
+    if len(rej):
+        ax.plot(rej, [0.02] * len(rej), "|", color="tab:red", ms=8, mew=1.2,
+                transform=ax.get_xaxis_transform(), label="fix refused (Kalman gate)")
+    for k, ts in enumerate(rst):
+        ax.axvline(ts, color="tab:red", lw=0.8, ls="--", label="Kalman reset onto the fix" if k == 0 else None)
+
+
+def _max_rejects() -> int:
+    from estimators.position_kalman import Params
+
+    return Params().max_gps_rejects
+
+
+def _gps_events_note(d: dict) -> str:
+    rej, rst = d.get("gps_rejected_t_s", ()), d.get("gps_reset_t_s", ())
+    if not len(rej) and not len(rst):
+        return ""
+    return (f"Kalman filter: {len(rej)} GPS fix(es) refused by its innovation gate (red ticks), "
+            f"{len(rst)} reset(s) onto the fix that made {_max_rejects()} refusals in a row (red dashed)")
 
 
 def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
