@@ -184,6 +184,41 @@ def is_nmea_second(msg) -> bool:
     return msg.get_type() == "NAMED_VALUE_INT" and name.split("\0", 1)[0] == NMEA_SECOND_NAME
 
 
+SERIAL_GPS_CHUNK = 70  # SERIAL_CONTROL's data[70]
+
+
+def encode_serial_gps(mav: MAVLink, data: bytes, baud: int) -> list:
+    """The bytes the simulator wrote to its NMEA serial line, as SERIAL_CONTROL records
+    (device GPS1, flag REPLY: data coming from the device; ``baud`` the line's; 70 B each):
+    what the simulator keeps in its tlog of that line, never sent on the sensor link, so that a
+    flight whose estimator read the GPS from the line (`--gps nmea`) can be replayed from its
+    tlog with the fixes it got (docs/replay.md)."""
+    del mav
+    if not isinstance(data, (bytes, bytearray)):
+        raise ValueError(f"data must be bytes, got {type(data).__name__}")
+    if not (isinstance(baud, int) and 0 < baud < 2**32):
+        raise ValueError(f"baud must be an int in [1, 2^32), got {baud!r}")
+    out = []
+    for k in range(0, len(data), SERIAL_GPS_CHUNK):
+        chunk = bytes(data[k:k + SERIAL_GPS_CHUNK])
+        out.append(dialect.MAVLink_serial_control_message(
+            dialect.SERIAL_CONTROL_DEV_GPS1, dialect.SERIAL_CONTROL_FLAG_REPLY, 0, baud, len(chunk),
+            list(chunk) + [0] * (SERIAL_GPS_CHUNK - len(chunk))))
+    return out
+
+
+def serial_gps_bytes(msg) -> bytes | None:
+    """The line bytes of one :func:`encode_serial_gps` record; None for any other message
+    (another device, a request rather than a reply, another type)."""
+    if msg.get_type() != "SERIAL_CONTROL" or msg.device != dialect.SERIAL_CONTROL_DEV_GPS1:
+        return None
+    if not msg.flags & dialect.SERIAL_CONTROL_FLAG_REPLY:
+        return None
+    n = max(0, min(int(msg.count), SERIAL_GPS_CHUNK))
+    data = msg.data
+    return bytes(data[:n]) if not isinstance(data, (bytes, bytearray)) else bytes(data[:n])
+
+
 # ----------------------------------------------------------------------------- HIL_GPS
 
 _G = _to("HIL_GPS")

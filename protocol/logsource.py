@@ -25,6 +25,8 @@ skipped is counted in ``stats``.
 
 from __future__ import annotations
 
+import bisect
+
 import contextlib
 import datetime
 import io
@@ -86,6 +88,9 @@ class HilFrame:
     gps: GpsFix | None = None
     truth: TruthState | None = None
     reset: bool = False
+    # the bytes the simulator wrote to its NMEA serial line just before this frame (its tlog's
+    # SERIAL_CONTROL records, hil.encode_serial_gps): what an estimator on `--gps nmea` read
+    nmea: bytes = b""
 
     @property
     def time_boot_ms(self) -> int:
@@ -138,10 +143,16 @@ def _read_hil(path: str, records) -> HilRecording:
     answers: dict = {}
     origin = None
     mission_start = None
+    serial: dict[int, bytearray] = {}  # record time (= frame time) -> NMEA line bytes
     counts = stats.counts
-    for _, msg in records:
+    for t_rec, msg in records:
         t = msg.get_type()
-        if t == "NAMED_VALUE_FLOAT":
+        if t == "SERIAL_CONTROL":
+            data = hil.serial_gps_bytes(msg)
+            if data is None:
+                continue
+            serial.setdefault(int(t_rec), bytearray()).extend(data)
+        elif t == "NAMED_VALUE_FLOAT":
             name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else msg.name
             if name.split("\0", 1)[0] == hil.MISSION_START_NAME and mission_start is None and math.isfinite(msg.value):
                 mission_start = float(msg.value)
@@ -189,6 +200,16 @@ def _read_hil(path: str, records) -> HilRecording:
             continue
         counts[t] = counts.get(t, 0) + 1
     ordered = [frames[k] for k in sorted(frames)]
+    if serial:
+        # each second's bytes belong to the frame recorded at the same time (the simulator writes
+        # them just before that frame); any other record time goes to the next frame
+        keys = [f.time_usec for f in ordered]
+        for t_rec in sorted(serial):
+            j = bisect.bisect_left(keys, t_rec)
+            if j < len(ordered):
+                ordered[j].nmea += bytes(serial[t_rec])
+            else:
+                stats.skipped_packets += 1  # after the last frame: nothing read it
     return HilRecording(path=path, frames=ordered, answers=answers, stats=stats, origin=origin,
                         mission_start_s=mission_start)
 

@@ -68,7 +68,14 @@ def parse_endpoint(text: str) -> Endpoint:
         raise ValueError(f"endpoint {text!r}: expected kind udp, udpin or udpout, got {kind!r}")
     if not port_text.isdigit():
         raise ValueError(f"endpoint {text!r}: expected a decimal port number, got {port_text!r}")
-    return Endpoint(KINDS[kind.lower()], host, int(port_text))
+    if not host:
+        raise ValueError(f"endpoint {text!r}: expected a host name or address before the port")
+    kind = KINDS[kind.lower()]
+    port, lo = int(port_text), (1 if kind == "udpout" else 0)  # udpin 0: an ephemeral port
+    if not lo <= port <= 65535:
+        raise ValueError(f"endpoint {text!r}: expected a port in [{lo}, 65535]"
+                         + (" (a link that sends needs a peer's port)" if lo else "") + f", got {port}")
+    return Endpoint(kind, host, port)
 
 
 def _is_loopback(host: str) -> bool:

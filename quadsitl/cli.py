@@ -133,6 +133,27 @@ def check_output_file(path: str | None, option: str, prog: str) -> None:
         sys.exit(2)
 
 
+def open_gcs_links(specs, prog: str) -> list:
+    """The estimator's ground-station links from ``--gcs`` values ('none' skipped; 'udp:' listens,
+    as MAVProxy's does), each opened (so a host that does not resolve or a port in use is found
+    here); a bad one: a line naming the value, exit status 2, the links opened so far closed."""
+    from protocol.transport import LinkError, UdpLink, parse_endpoint
+
+    links = []
+    for spec in specs:
+        if spec == "none":
+            continue
+        full = "udpin:" + spec[4:] if spec.startswith("udp:") else spec
+        try:
+            links.append(UdpLink(parse_endpoint(full)))
+        except (ValueError, LinkError) as exc:
+            for link in links:
+                link.close()
+            click.echo(f"quadsitl {prog}: --gcs: {str(exc).replace(full, spec)}", err=True)
+            sys.exit(2)
+    return links
+
+
 @contextlib.contextmanager
 def stop_on_sigint(node, hits: list):
     """While inside: Ctrl-C asks ``node`` (a SimNode) to stop after the frame in hand (a flag,

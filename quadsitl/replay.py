@@ -115,8 +115,42 @@ def _compare_len(key) -> int:
     return 4 if key[1] == "ATTITUDE_QUATERNION" and key[0] != PRIMARY_COMPONENT else 6 if key[1] != "ATTITUDE_QUATERNION" else 7
 
 
+class _RecordedLine:
+    """The reader side of the NMEA line as the tlog recorded it: each frame's bytes, once."""
+
+    def __init__(self):
+        self.pending = b""
+
+    def read_available(self) -> bytes:
+        data, self.pending = self.pending, b""
+        return data
+
+    def close(self) -> None:
+        pass
+
+
+GPS_SOURCES = ("auto", "hil", "nmea")
+
+
 def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progress=None,
-               until_s: float | None = None) -> ReplayResult:
+               until_s: float | None = None, gps: str = "auto") -> ReplayResult:
+    """``gps``: where the filters' fixes come from. 'hil': the frames' HIL_GPS; 'nmea': the NMEA
+    line's bytes the simulator recorded (a flight on `--gps nmea`), decoded frame by frame as the
+    live estimator's serial input decodes them (quadsitl.nodes.nmea_in), the HIL_GPS ignored;
+    'auto': 'nmea' when the tlog holds such bytes."""
+    if gps not in GPS_SOURCES:
+        raise ValueError(f"gps: expected one of {', '.join(GPS_SOURCES)}, got {gps!r}")
+    has_nmea = any(getattr(fr, "nmea", b"") for fr in rec.frames)
+    if gps == "nmea" and not has_nmea:
+        raise LogFormatError(f"{rec.path}: --gps nmea: the tlog holds no NMEA line bytes (SERIAL_CONTROL from GPS1): "
+                             "it was not recorded from a flight on --gps nmea")
+    line = gps_in = None
+    gps_notes = []
+    if gps == "nmea" or (gps == "auto" and has_nmea):
+        from quadsitl.nodes.nmea_in import NmeaGpsInput
+
+        line = _RecordedLine()
+        gps_in = NmeaGpsInput(rec.path, reader=line, warn=gps_notes.append, clock=lambda: 0.0)
     core = EstimatorCore(config)
     names = config.attitude
     n = len(rec.frames)
@@ -132,7 +166,12 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
     for i, fr in enumerate(rec.frames):
         if fr.reset:
             core.reset()
-        out = core.process(fr.imu, fr.mag, fr.baro, fr.gps)
+        if gps_in is not None:  # as the live node: the line polled every frame, its fix stamped then
+            line.pending = getattr(fr, "nmea", b"")
+            fix = gps_in.poll(fr.imu.t_s)
+        else:
+            fix = fr.gps
+        out = core.process(fr.imu, fr.mag, fr.baro, fix)
         t_rel[i] = fr.imu.t_s - t0
         for name in names:
             est_e[name][i] = quat_to_euler(out.attitude[name])
@@ -183,8 +222,15 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
         notes.append(
             f"{differing} of {answered} answered frames differ from the live answers: the tlog does not record "
             "the live estimator's options; replay with the ones it ran with (--attitude, --position, --tuning, "
-            "--params, --gps-accel, --gyro-cal, --compass-offsets, --gps-delay, --declination); a flight on "
-            "--gps nmea took its fixes from the serial line, which the tlog does not hold")
+            "--params, --gps-accel, --gyro-cal, --compass-offsets, --gps-delay, --declination)"
+            + ("; the GPS came from the recorded NMEA line: if the live estimator read HIL_GPS, --gps hil"
+               if gps_in is not None else "; a flight on --gps nmea recorded before session 14 took its fixes "
+               "from the serial line, which its tlog does not hold"))
+    if gps_in is not None:
+        notes.append(f"GPS from the NMEA line the tlog recorded ({gps_in.fixes} GGA + VTG seconds decoded as the "
+                     "estimator's serial input does; HIL_GPS not used; --gps hil for those)"
+                     + (f"; {'; '.join(gps_notes)}" if gps_notes else "")
+                     + (f"; line errors {dict(gps_in.errors)}" if gps_in.errors else ""))
     compared = int(np.sum(scored)) if n else 0
     if n and not compared:
         span = float(t_rel[-1])
@@ -543,7 +589,7 @@ def default_real_skip(span_s: float) -> float:
 
 def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = None, fmt: str = "auto",
            igrf_from_log: bool = True, progress=None, until_s: float | None = None,
-           autopilot_dcm: bool = True) -> ReplayResult:
+           autopilot_dcm: bool = True, gps: str = "auto") -> ReplayResult:
     """Replay the recording at ``path`` (see the module docstring).  ``skip_s``: seconds at the
     start left out of the scores (None: our tlogs from the plan's mission start the simulator
     recorded, else 0; real logs :func:`default_real_skip`, and from the first sample when
@@ -551,7 +597,8 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
     (e.g. to leave out a crash at the end).  ``igrf_from_log``: when the config keeps the default IGRF epoch and the log carries
     a GPS date, evaluate the IGRF at the log's date.  ``autopilot_dcm``: where an ArduPilot log
     holds its DCM's attitude, also score our DCM set up as that one against it
-    (:attr:`ReplayResult.autopilot_dcm`).  Raises
+    (:attr:`ReplayResult.autopilot_dcm`).  ``gps``: our tlogs' GPS source (:func:`replay_hil`;
+    real logs have their own GPS messages).  Raises
     :class:`protocol.logsource.LogFormatError` for a missing file or a file of the wrong kind."""
     cfg = core_config if core_config is not None else CoreConfig()
     rec = open_recording(path, fmt)
@@ -575,7 +622,7 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
                         "over the whole flight, take-off included, as fly does")
         if rec.frames:
             _check_window(span, skip, until_s)
-        res = replay_hil(rec, cfg, skip, progress, until_s)
+        res = replay_hil(rec, cfg, skip, progress, until_s, gps=gps)
         if note:
             res.notes.insert(0, note)
         return res

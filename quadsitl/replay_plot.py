@@ -55,6 +55,36 @@ def _shade_unscored(ax, t, scored) -> None:
         ax.axvspan(t[a], t[min(b, t.size - 1)], color="0.9", zorder=0, lw=0)
 
 
+def fit_to_scored(ax, scored_values, all_values: dict, symmetric: bool = True, floor: float = 2.0,
+                  what: str = "error") -> None:
+    """Scale ``ax``'s y axis to what is scored (the 99.5th percentile of |value| in
+    ``scored_values``, arrays in deg, x 1.2, at least ``floor``; ``symmetric`` False: the
+    scored range with a margin) and name on the panel whatever of ``all_values`` (name -> array)
+    runs off that scale elsewhere (a flip after the scored window, a take-off transient), rather
+    than letting it set the scale or hiding it."""
+    vals = np.concatenate([np.ravel(np.asarray(v, float)) for v in scored_values]) if scored_values else np.empty(0)
+    vals = vals[np.isfinite(vals)]
+    if vals.size == 0:
+        return
+    if symmetric:
+        lim = max(floor, float(np.percentile(np.abs(vals), 99.5)) * 1.2)
+        lo, hi = -lim, lim
+    else:
+        a, b = float(np.percentile(vals, 0.25)), float(np.percentile(vals, 99.75))
+        pad = max(floor / 2, 0.1 * (b - a))
+        lo, hi = a - pad, b + pad
+    ax.set_ylim(lo, hi)
+    cut = []
+    for name, v in all_values.items():
+        v = np.asarray(v, float)
+        v = v[np.isfinite(v)]
+        if v.size and (v.max() > hi or v.min() < lo):
+            cut.append(f"{name} {max(abs(v.max()), abs(v.min())) if symmetric else (v.max() if v.max() > hi else v.min()):.0f}")
+    if cut:
+        ax.text(0.01, 0.97, f"off scale ({f'peak |{what}|' if symmetric else what}, deg): {', '.join(cut)}",
+                transform=ax.transAxes, va="top", fontsize=7, color="0.3")
+
+
 def _finish(plt, fig, axs, title: str, path: str) -> str:
     axs[0].set_title(title, fontsize=10)
     axs[-1].set_xlabel("s from the first IMU sample")
@@ -95,6 +125,9 @@ def plot_replay(res, out_dir) -> list:
         ax.plot(ti, ref_i[:, j], color="k", lw=1.6, label=ref_name)
         for name, e in s["estimate_deg"].items():
             ax.plot(ti, _broken(ti, np.asarray(e)[idx, j]), lw=0.8, label=name)
+        if j < 2:  # roll, pitch: the scored attitude sets the scale (yaw keeps its +-180)
+            series = {ref_name: ref[:, j], **{n: np.asarray(e)[:, j] for n, e in s["estimate_deg"].items()}}
+            fit_to_scored(ax, [v[scored] for v in series.values()], series, symmetric=False, what="extreme")
         ax.set_ylabel(f"{axes_names[j]}, deg")
         ax.grid(alpha=0.3)
     axs[0].legend(loc="upper right", fontsize=8, ncol=3)
@@ -103,10 +136,13 @@ def plot_replay(res, out_dir) -> list:
     fig, axs = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
     for j, ax in enumerate(axs):
         _shade_unscored(ax, t, scored)
+        errs = {}
         for name, e in s["estimate_deg"].items():
             d = (np.asarray(e)[:, j] - ref[:, j] + 180.0) % 360.0 - 180.0
             rms = res.attitude_rmse_deg[name][axes_names[j]]
             ax.plot(ti, _broken(ti, d[idx]), lw=0.8, label=f"{name} (RMS {rms:.2f})")
+            errs[name] = d
+        fit_to_scored(ax, [e[scored] for e in errs.values()], errs)
         ax.axhline(0.0, color="k", lw=0.6)
         ax.set_ylabel(f"{axes_names[j]} error, deg")
         ax.grid(alpha=0.3)
@@ -126,6 +162,10 @@ def plot_replay(res, out_dir) -> list:
             rms = res.autopilot_dcm["attitude_rmse_deg"][axes_names[j]]
             ax.plot(ti, _broken(ti, np.asarray(ap["estimate_deg"])[idx, j]), lw=0.8, color="tab:blue",
                     label=f"our DCM as the autopilot's (RMS {rms:.2f})")
+            if j < 2:
+                m = np.asarray(ap["scored"], bool)
+                series = {"ArduPilot's": np.asarray(ap["reference_deg"])[:, j], "ours": np.asarray(ap["estimate_deg"])[:, j]}
+                fit_to_scored(ax, [v[m] for v in series.values()], series, symmetric=False, what="extreme")
             ax.set_ylabel(f"{axes_names[j]}, deg")
             ax.grid(alpha=0.3)
         axs[0].legend(loc="upper right", fontsize=8)

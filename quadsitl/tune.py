@@ -942,6 +942,42 @@ def _key_of(run: Runner, params: dict) -> str:
 # ---------------------------------------------------------------------------------- plots
 
 
+def axis_label(d: Dim) -> str:
+    """A parameter's axis label: its short name, the dataclass field where that differs (Suh's
+    'q1 = att_process_var'), and the unit once: 'beta [rad/s]', not 'beta = beta [rad/s]'."""
+    name = d.label if d.label == d.field else f"{d.label} = {d.field}"
+    return f"{name} [{d.unit}]"
+
+
+def fit_suptitle(fig, text: str, fontsize: float = 10.0, margin: float = 0.02):
+    """``fig.suptitle(text)`` wrapped (textwrap, at word boundaries) so that every line fits the
+    figure's width less ``margin`` on each side, then ``tight_layout`` with room for it. A
+    one-parameter landscape is 4.2 in wide and a long title was cut off at both edges."""
+    import textwrap
+
+    get = getattr(fig.canvas, "get_renderer", None)
+    if get is None:  # a canvas without a renderer of its own: measure on Agg's
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        get = FigureCanvasAgg(fig).get_renderer
+    renderer = get()
+    room = fig.bbox.width * (1.0 - 2.0 * margin)
+    # first guess from the width: an average character of DejaVu Sans is about 0.6 em
+    width = max(20, int(room / (0.6 * fontsize * fig.dpi / 72.0)))
+    title = None
+    while True:
+        wrapped = "\n".join(textwrap.wrap(text, width=width)) or text
+        if title is None:
+            title = fig.suptitle(wrapped, fontsize=fontsize)
+        else:
+            title.set_text(wrapped)
+        if title.get_window_extent(renderer).width <= room or width <= 20:
+            break
+        width -= 4
+    fig.tight_layout()  # makes room above the axes for the title's lines
+    return title
+
+
 def plot_landscape(cfg: TuneConfig, summary: dict) -> list:
     """PNG figures of the cost landscape from the results file: cost vs each parameter (figures
     3.1, 3.2, 3.18), and for Ferrarese cost over (q1, q2) log-log (figure 3.6)."""
@@ -972,7 +1008,7 @@ def plot_landscape(cfg: TuneConfig, summary: dict) -> list:
         ax.scatter([summary["best_params"][d.field]], [summary["cost_after"]], marker="*", s=160, color="k",
                    zorder=5, label="best")
         ax.set_xscale("log")
-        ax.set_xlabel(f"{d.label} = {d.field} [{d.unit}]")
+        ax.set_xlabel(axis_label(d))
         ax.set_ylim(min(costs.min() if len(costs) else 0, summary["cost_after"], summary["cost_before"]) * 0.95,
                     max(top, summary["cost_before"]) * 1.1)
         ax.grid(True, which="both", alpha=0.3)
@@ -980,12 +1016,11 @@ def plot_landscape(cfg: TuneConfig, summary: dict) -> list:
     axes[0][-1].legend(fontsize=7)
     beat = summary["cost_after"] < summary["cost_before"]
     hidden = int(np.sum(costs > max(top, summary["cost_before"]) * 1.1)) if len(costs) else 0
-    fig.suptitle(f"{name}: cost over {summary['n_flights']} flight(s): defaults {summary['cost_before']:.4g}, "
+    fit_suptitle(fig, f"{name}: cost over {summary['n_flights']} flight(s): defaults {summary['cost_before']:.4g}, "
                  + (f"best {summary['cost_after']:.4g}" if beat else
                     f"no trial beat them (best trial {summary['cost_after']:.4g})")
                  + (f"; {hidden} trial(s) above the axis (it ends at 1.1 x the larger of the 90th percentile and the defaults' cost)" if hidden else ""),
                  fontsize=10)
-    fig.tight_layout()
     p = out / f"tune_{name}_landscape.png"
     fig.savefig(p, dpi=110)
     plt.close(fig)

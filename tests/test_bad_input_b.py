@@ -502,3 +502,33 @@ def test_broad_refuses_trials_without_any_motion_phase_before_work(tmp_path, mon
 
     r = CliRunner().invoke(bench_command, ["--runs", "20000", "--samples", "2500"])
     assert r.exit_code == 2 and "2e+07 samples per batch-runs call" in r.output
+
+
+# ------------------------------------------------------------ session 14: links refused up front
+
+
+def test_fly_refuses_a_bad_ground_station_link_before_the_estimator_starts(monkeypatch):
+    # `fly --gcs foo:bar` used to start the estimator process and report its failure with exit
+    # status 1 ("the estimator did not start:  quadsitl estimate: ..."); the value is now checked
+    # as the estimator would (parsed, the host resolved), before any process starts
+    import quadsitl.commands.fly as fly
+
+    def no_start(*a, **k):
+        raise AssertionError("the estimator was started for a bad --gcs")
+
+    monkeypatch.setattr(fly, "start_estimator", no_start)
+    for value, fragment in (("foo:bar", "expected KIND:HOST:PORT"),
+                            ("udpout:999.1.1.1:14550", "cannot reach 999.1.1.1:14550"),
+                            ("udpout:127.0.0.1:0", "expected a port in [1, 65535]")):
+        r = CliRunner().invoke(main, ["fly", "--gcs", value, "--duration", "20"])
+        _one_line_exit_2(r, "quadsitl fly: --gcs:", fragment)
+
+
+def test_an_endpoint_port_out_of_range_is_said_in_the_users_words():
+    # `sim --estimator udp:127.0.0.1:99999` said "Endpoint.port: ... for udpout": a class name and
+    # a kind the user did not type. The message now quotes what was given.
+    r = CliRunner().invoke(main, ["sim", "--estimator", "udp:127.0.0.1:99999", "--duration", "1"])
+    _one_line_exit_2(r, "--estimator: endpoint 'udp:127.0.0.1:99999': expected a port in [1, 65535]", "got 99999")
+    assert "Endpoint." not in r.stderr and "udpout" not in r.stderr
+    r = CliRunner().invoke(main, ["estimate", "--listen", "udp::14560"])
+    _one_line_exit_2(r, "expected a host name or address")

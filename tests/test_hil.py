@@ -342,3 +342,36 @@ def test_decode_selected_decodes_only_what_is_asked_and_falls_back_on_odd_datagr
     # garbage in front: not cleanly framed, so the robust full decoder takes it
     got, rest = dec.decode_selected(b"\x00\x01" + data, lambda comp, msgid: False)
     assert len(got) == 2 and rest == []
+
+
+def test_serial_gps_records_round_trip_and_reach_their_frame(tmp_path):
+    # the NMEA line's bytes kept in the simulator's tlog (SERIAL_CONTROL, device GPS1, flag REPLY,
+    # 70 B per record) come back whole, in order, on the frame recorded at the same time; other
+    # SERIAL_CONTROL traffic (another device, a request) is not taken for the line
+    from protocol.logsource import open_log
+    from protocol.mavlink import dialect, encode, make_mav
+    from protocol.tlog import TlogWriter
+    from quadsitl.samples import ImuSample
+
+    mav = make_mav(1, 1)
+    second = b"$GPGGA,100000.00,4413.0000,N,01202.0000,E,1,07,1.0,30.0,M,0.0,M,,*00\r\n" * 3 + b"$GP"
+    assert len(second) == 210 + 3  # three records of 70 B and one of 3
+    recs = hil.encode_serial_gps(mav, second, 4800)
+    assert [r.count for r in recs] == [70, 70, 70, 3] and all(len(r.data) == 70 for r in recs)
+    assert b"".join(hil.serial_gps_bytes(r) for r in recs) == second
+    other = dialect.MAVLink_serial_control_message(dialect.SERIAL_CONTROL_DEV_TELEM1, dialect.SERIAL_CONTROL_FLAG_REPLY,
+                                                   0, 57600, 3, [65] * 70)
+    request = dialect.MAVLink_serial_control_message(dialect.SERIAL_CONTROL_DEV_GPS1, 0, 0, 4800, 3, [65] * 70)
+    assert hil.serial_gps_bytes(other) is None and hil.serial_gps_bytes(request) is None
+    path = tmp_path / "s.tlog"
+    w = TlogWriter(str(path))
+    for k in range(3):
+        t_us = 4000 * (k + 1)
+        imu = ImuSample(t_s=t_us * 1e-6, gyro_b=np.zeros(3), accel_b=np.array([0.0, 0.0, -9.81]))
+        w.write(t_us, encode(mav, hil.encode_hil_sensor(mav, imu, None, None, t_us)))
+        if k == 1:
+            for r in recs + [other, request]:
+                w.write(t_us, encode(mav, r))
+    w.close()
+    rec = open_log(str(path))
+    assert [f.nmea for f in rec.frames] == [b"", second, b""]

@@ -379,6 +379,27 @@ def test_fly_on_the_nmea_serial_path(tmp_path):
     # GGA prints ddmm.mmmm (0.19 m) and the GPS model errs by ~3 m: the estimate stays within
     # a few GPS sigmas of the truth (10 m, about 3 sigma)
     assert max(m["position_rmse_m"].values()) < 10.0
+    # the tlog keeps the line's bytes (SERIAL_CONTROL from GPS1, session 14): replay decodes them
+    # as the estimator did and reproduces every live answer bit for bit (float32), where the
+    # frames' HIL_GPS (what a tlog offered before) gives other positions (a GGA is 0.19 m coarse
+    # and carries no vertical speed)
+    from click.testing import CliRunner
+
+    from quadsitl.cli import main
+
+    def replayed(*extra):
+        r = CliRunner().invoke(main, ["replay", str(tmp_path / "n.tlog"), "--json", "--quiet", *extra])
+        assert r.exit_code == 0, r.output
+        return json.loads(r.output[r.output.index("{"):])
+
+    nmea = replayed()
+    assert nmea["answers"]["frames_answered"] == 2000 and nmea["answers"]["frames_differing"] == 0, nmea["answers"]
+    assert any(n.startswith("GPS from the NMEA line the tlog recorded (8 GGA + VTG seconds")
+               for n in nmea["notes"]), nmea["notes"]
+    # fly scores the position it was sent (GLOBAL_POSITION_INT, 1e-7 deg = 1.1 cm steps), replay
+    # its own float64: the same to well under one step
+    assert nmea["position_rmse_m"] == pytest.approx(m["position_rmse_m"], abs=2e-3)
+    assert replayed("--gps", "hil")["answers"]["frames_differing"] > 0
 
 
 def test_an_estimator_gone_at_the_end_does_not_fail_the_flight():

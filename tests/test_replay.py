@@ -401,3 +401,48 @@ def test_an_nmea_capture_or_a_non_json_params_file_is_refused_saying_what_it_is(
     r = CliRunner().invoke(main, ["replay", str(nmea), "--params", str(bad)])
     assert r.exit_code == 2 and r.output.startswith(f"quadsitl replay: --params {bad}: not a best_<filter>.json"), \
         r.output
+
+
+def test_replay_figures_are_scaled_to_the_scored_window(tmp_path):
+    # a real log's flip after the scored window (log171's end, +-150 deg) used to set the error
+    # figure's scale and squash the scored 2-10 deg errors into a thin band (session 14 review).
+    # GIVEN errors of +-3 deg where scored and a 150 deg excursion where not, THEN the error
+    # panels' scale is the scored one (99.5th percentile x 1.2) and the excursion is named on the
+    # panel; the attitude figure's roll/pitch panels likewise (yaw keeps its +-180)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from quadsitl.replay import ReplayResult
+    from quadsitl.replay_plot import plot_replay
+
+    n = 2000
+    t = np.arange(n) * 0.01
+    scored = t < 15.0
+    ref = np.zeros((n, 3))
+    est = np.column_stack([3.0 * np.sin(t), 2.0 * np.cos(t), np.zeros(n)])
+    est[t > 17.0, 0] = 150.0  # the flip, unscored
+    rmse = {"dcm": {"roll": 2.1, "pitch": 1.4, "yaw": 0.0}}
+    res = ReplayResult(path="x.bin", kind="dataflash", reference="ATT", stats={}, frames=n, duration_s=20.0,
+                       skip_s=0.0, until_s=15.0, compared_samples=int(scored.sum()), attitude_rmse_deg=rmse,
+                       position_rmse_m=None, answers=None, declination_deg=0.0, declination_source="none",
+                       core_counters={},
+                       series={"t_s": t, "reference_deg": ref, "estimate_deg": {"dcm": est}, "scored": scored})
+    figs = []
+    real_close = plt.close
+    try:
+        plt.close = figs.append
+        plot_replay(res, str(tmp_path))
+    finally:
+        plt.close = real_close
+    att, err = figs[0], figs[1]
+    lo, hi = err.axes[0].get_ylim()
+    assert hi == pytest.approx(-lo) and 3.0 <= hi <= 3.0 * 1.2 + 1e-9, (lo, hi)
+    assert [tx.get_text() for tx in err.axes[0].texts] == ["off scale (peak |error|, deg): dcm 150"]
+    assert err.axes[1].texts == [] or all("off scale" not in tx.get_text() for tx in err.axes[1].texts)
+    lo, hi = att.axes[0].get_ylim()
+    assert hi < 10.0 and lo > -10.0, (lo, hi)
+    assert any("off scale" in tx.get_text() and "dcm 150" in tx.get_text() for tx in att.axes[0].texts)
+    for f in figs:
+        real_close(f)

@@ -131,14 +131,14 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
         for k in broad.METRICS:
             vals = [row.get(c)[k] if row.get(c) else float("nan") for c in cols]
             label = name if k == "total_rmse_deg" else "  " + k.split("_")[0]
-            click.echo(f"{label:44s} " + " ".join(f"{v:10.3f}" for v in vals))
+            click.echo(f"{label:44s} " + " ".join(_cell(v) for v in vals))
     if s["unscored_trials"]:
         click.echo("not in the means (no scored sample" + (f" in the first {samples} samples" if samples else "")
                    + "): " + ", ".join(s["unscored_trials"]))
     pm = s["broad_published_mean_same_trials"]
     for k in broad.METRICS:
         vals = [s["mean"][c][k] for c in broad.FILTERS] + [pm[a][k] if a in pm else float("nan") for a in ("madgwick", "mahony")]
-        click.echo(f"{'MEAN ' + k:44s} " + " ".join(f"{v:10.3f}" for v in vals))
+        click.echo(f"{'MEAN ' + k:44s} " + " ".join(_cell(v) for v in vals))
     p39 = s["broad_published_mean_39_trials"]
     if p39:
         click.echo("BROAD published mean over all 39 trials (total): "
@@ -154,6 +154,14 @@ def command(directory, samples, workers, params_files, out_dir, no_plots, as_jso
         click.echo(f"Target: not assessed (interrupted: {len(results)} of {len(paths)} trials)")
     if interrupted:
         sys.exit(130)
+
+
+def _cell(v) -> str:
+    """A table cell: the RMSE to 3 decimals, or a dash where there is none (a trial with no
+    scored sample: its RMSE is NaN, null in --json; a published figure missing for a trial)."""
+    if v is None or not np.isfinite(v):
+        return f"{'-':>10s}"
+    return f"{v:10.3f}"
 
 
 def plot_rmse(s: dict, out_dir) -> str:

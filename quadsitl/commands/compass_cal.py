@@ -73,6 +73,8 @@ def command(scenario_name, seed, duration, refine, soft_iron, out_path, as_json)
         click.echo("predicted 1-sigma (uT):           " + " ".join(f"{v * ut:.4f}" for v in cal.sigma_offsets_t))
         click.echo(f"fit residual RMS {cal.residual_t * ut:.4f} uT, field norm {cal.field_norm_t * ut:.3f} uT")
         for k, v in cal.ardupilot_params().items():
-            click.echo(f"{k} {v:.1f}" if k.startswith("COMPASS_OFS") else f"{k} {v:.5f}")
+            # COMPASS_OFS_* are milligauss (compass_ofs_mgauss: -b / 1e-7 T), added to the raw
+            # reading; DIA/ODI are a dimensionless matrix. --out's file keeps its own format
+            click.echo(f"{k} {v:.1f} mG (added)" if k.startswith("COMPASS_OFS") else f"{k} {v:.5f}")
         if out_path is not None:
             click.echo(f"written: {out_path}")

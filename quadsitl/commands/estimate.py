@@ -8,7 +8,7 @@ import sys
 
 import click
 
-from quadsitl.cli import Finite, check_output_file
+from quadsitl.cli import Finite, check_output_file, open_gcs_links
 
 ATTITUDE_HELP = (
     "Attitude filters to run, comma-separated, any subset of dcm,madgwick,suh,ferrarese; the first "
@@ -231,16 +231,7 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
         from protocol.tlog import TlogWriter
 
         tlog = TlogWriter(tlog_path)
-    gcs_links = []
-    for spec in gcs:
-        if spec == "none":
-            continue
-        full = "udpin:" + spec[4:] if spec.startswith("udp:") else spec
-        try:
-            gcs_links.append(UdpLink(parse_endpoint(full)))
-        except (ValueError, LinkError) as exc:
-            click.echo(f"quadsitl estimate: --gcs: {str(exc).replace(full, spec)}", err=True)
-            sys.exit(2)
+    gcs_links = open_gcs_links(gcs, "estimate")
     ignored = []
     if signing_key and not gcs_links:
         ignored.append("--signing-key (no ground-station link: --gcs none)")

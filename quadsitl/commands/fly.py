@@ -14,7 +14,7 @@ import numpy as np
 
 from quadsitl.commands.estimate import build_core_config, core_options
 from quadsitl.cli import (DURATION, SCENARIO_HELP, SEED, Speed, _load_scenario, _progress_printer, check_output_file,
-                          json_text, stop_on_sigint)
+                          json_text, open_gcs_links, stop_on_sigint)
 
 
 def free_udp_port() -> int:
@@ -43,7 +43,8 @@ def start_estimator(port: int, attitude: str, position: str, declination: str, g
     if "listening" not in line:
         proc.kill()
         err = proc.stderr.read()
-        raise RuntimeError(f"the estimator did not start: {line.strip()} {err.strip()}")
+        said = " ".join(x for x in (line.strip(), err.strip()) if x) or f"exit status {proc.wait()}"
+        raise RuntimeError(f"the estimator process did not start; it said: {said}")
     if time.monotonic() > deadline:
         proc.kill()
         raise RuntimeError("the estimator took too long to start")
@@ -247,6 +248,8 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
 
     sc = _load_scenario(scenario_name, duration, seed)
     check_output_file(tlog_path, "--tlog", "fly")
+    for link in open_gcs_links(gcs, "fly"):  # refused here, before the estimator starts
+        link.close()
     latency = sc.sensors.gps.latency_s
     if latency and abs(latency - gps_delay_s) > 1e-9 and not as_json:
         click.echo(f"quadsitl fly: the scenario's GPS fixes are {latency:g} s old and the estimator is told "

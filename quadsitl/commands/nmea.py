@@ -34,7 +34,10 @@ captures): the file's bytes as they are, cut into the receiver's output cycles a
 time (GGA, RMC, GLL, GNS), one cycle at a time on the cycles' own clock (1 s apart where the
 capture gives no time), at --speed; --scenario, --duration and --seed are then ignored. A
 receiver that sent more than the line carries at --baud (a u-blox at 9600 sends up to 760 B a
-second) falls behind, and whole cycles are dropped and counted."""
+second) falls behind: cycles are dropped (whole ones at --speed other than max), and the summary
+says how many bytes the line dropped. A file that is not NMEA text (more than 10 % of its bytes
+not printable ASCII: a binary file such as TSIP or a .mat; or under half of its text on lines
+beginning with $) is refused, exit status 2, before any port is opened."""
 
 
 def _speed(ctx, param, value):
@@ -84,10 +87,15 @@ def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, 
         from quadsitl.commands.estimate import _given
 
         with open(replay_path, "rb") as f:
-            cycles = capture_seconds(f.read())
+            raw = f.read()
+        cycles = capture_seconds(raw)
         if not any(data.lstrip().startswith(b"$") or b"\n$" in data for _, data in cycles):
             click.echo(f"quadsitl nmea: --replay {replay_path}: no NMEA sentence in the file (a line beginning "
                        "with $)", err=True)
+            sys.exit(2)
+        why = not_nmea_text(raw)
+        if why is not None:  # refused before any pty or port is opened
+            click.echo(f"quadsitl nmea: --replay {replay_path}: not an NMEA capture: {why}", err=True)
             sys.exit(2)
         unused = [opt for opt, name in (("--scenario", "scenario_name"), ("--duration", "duration"),
                                         ("--seed", "seed"), ("--rmc", "rmc"), ("--date", "rmc_date")) if _given(name)]
@@ -148,17 +156,73 @@ def command(port, baud, scenario_name, duration, seed, speed, wait_s, linger_s, 
         signal.signal(signal.SIGTERM, old_term)
         if log is not None:
             log.close()
-    c = out.counters
     wall = time.monotonic() - wall0 if wall0 is not None else 0.0
-    line = out.line.counters
-    what = "seconds" if cycles is None else f"of the capture's {len(cycles)} cycles"
-    click.echo(
-        f"quadsitl nmea: {c['seconds']} {what}, {c['bytes']} B at {baud} baud in {wall:.1f} s wall"
-        + (f", {line['writes_dropped']} {'seconds' if cycles is None else 'cycles'} dropped"
-           if line["writes_dropped"] else "")
-        + (" (interrupted)" if interrupted else ""), err=True)
+    click.echo(summary_line(out.counters, out.line.counters, out.line.paced, baud, wall,
+                            None if cycles is None else len(cycles), interrupted), err=True)
     if interrupted:
         sys.exit(130)
+
+
+NOT_TEXT_MAX = 0.10
+"""--replay refuses a file more than this fraction of whose bytes are not printable ASCII (nor TAB,
+CR, LF): NMEA is ASCII text. gpsd's captures in /work/shared/data/nmea have at most 0.15 % (a
+cold boot's NULs in gp-320fw, ESC in et-332), binary files 60-80 % (TSIP, MATLAB, DataFlash,
+tlog, ULog). NUL bytes alone do not make a file binary: a receiver at cold boot sends some."""
+
+SENTENCE_MIN = 0.5
+"""--replay refuses a text file less than this fraction of whose bytes (comment and blank lines
+aside) are on lines beginning with $ or ! (NMEA sentences): the gpsd captures have 91.5 % or
+more (et-332 has non-NMEA status lines), a .mat that holds a few "\\n$" byte pairs under 1 %."""
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def not_nmea_text(data: bytes) -> str | None:
+    """Why ``data`` is not an NMEA capture a receiver could have sent (a reason for a one-line
+    message), or None when it is one: see :data:`NOT_TEXT_MAX` and :data:`SENTENCE_MIN`."""
+    if not data:
+        return "the file is empty"
+    text = bytes(range(0x20, 0x7F)) + b"\t\r\n"
+    other = len(data.translate(None, text))
+    if other > NOT_TEXT_MAX * len(data):
+        first = next(i for i, b in enumerate(data) if b not in text)
+        return (f"{100.0 * other / len(data):.0f} % of its {len(data)} bytes are not printable ASCII "
+                f"({data.count(0)} NUL; the first at byte {first}): a binary file, and NMEA is ASCII text")
+    body = [ln.strip() for ln in data.splitlines() if ln.strip() and not ln.startswith(b"#")]
+    total = sum(len(ln) for ln in body)
+    on_sentences = sum(len(ln) for ln in body if ln[:1] in (b"$", b"!"))
+    if total and on_sentences < SENTENCE_MIN * total:
+        n_sentences = sum(ln[:1] in (b"$", b"!") for ln in body)
+        return (f"only {100.0 * on_sentences / total:.0f} % of its text is NMEA sentences ({n_sentences} of its "
+                f"{len(body)} lines, comments aside, begin with $)")
+    return None
+
+
+def summary_line(c, line, paced: bool, baud: int, wall: float, n_cycles: int | None, interrupted: bool) -> str:
+    """The end-of-run line on stderr. ``c``: NmeaOutput.counters (``seconds``: the seconds or
+    capture cycles handed to the line, ``bytes``: theirs); ``line``: NmeaLine.counters, whose
+    ``bytes_dropped`` are bytes of those the line did not send: with pacing (--speed not max),
+    whole cycles refused when the line's send buffer (TX_BUFFER_S of line time) was full, or
+    bits of one the consumer did not take; at --speed max, what of a write the consumer had not
+    taken within WRITE_TIMEOUT_S (the rest of that cycle). Its ``writes_dropped`` counts writes,
+    not cycles (a paced line's 8-byte chunks too), so it is not printed as cycles."""
+    from protocol.serial_link import TX_BUFFER_S, WRITE_TIMEOUT_S, line_bytes_per_s
+
+    n = c["seconds"]
+    if n_cycles is None:
+        text = f"quadsitl nmea: {_plural(n, 'second')}"
+    else:
+        text = f"quadsitl nmea: {n} of the capture's {_plural(n_cycles, 'cycle')}"
+    text += f", {c['bytes']} B at {baud} baud in {wall:.1f} s wall"
+    lost = line["bytes_dropped"]
+    if lost:
+        why = (f"more than {TX_BUFFER_S:g} s of line time, {int(TX_BUFFER_S * line_bytes_per_s(baud))} B at {baud} "
+               "baud, waiting to be sent: more than the line carries, or a consumer that stopped reading"
+               if paced else f"no consumer read them within {WRITE_TIMEOUT_S:g} s")
+        text += f"; the line dropped {lost} B of them ({why})"
+    return text + (" (interrupted)" if interrupted else "")
 
 
 MAX_CYCLE_GAP_S = 5.0

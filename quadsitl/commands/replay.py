@@ -31,7 +31,8 @@ def _fmt(x: float) -> str:
                    "mission start the simulator recorded (0 without it); real logs 30, or a quarter of the span of a "
                    "log shorter than 120 s]")
 @click.option("--until", "until_s", type=Finite(min=0.0, min_open=True), default=None,
-              help="Score only up to this many seconds after the first sample (after --skip).  [default: to the end]")
+              help="Score only up to this many seconds after the first IMU sample (the same origin as --skip, "
+                   "so --skip 30 --until 215 scores 30-215 s; it must exceed --skip).  [default: to the end]")
 @click.option("--format", "fmt", type=click.Choice(["auto", "tlog", "dataflash", "ulog"]), default="auto",
               show_default=True,
               help="Insist on a file kind: tlog (MAVLink), dataflash (ArduPilot .bin), ulog (PX4 ULog .ulg); "
@@ -70,10 +71,15 @@ def _fmt(x: float) -> str:
                    "also run our DCM set up as that one (the log's AHRS_RP_P / AHRS_YAW_P, AHRS_GPS_USE, "
                    "COMPASS_USE, COMPASS_DEC and the moment its automatic declination took over; heading "
                    "seeded from it) and score it against it.")
+@click.option("--gps", "gps_source", type=click.Choice(["auto", "hil", "nmea"]), default="auto", show_default=True,
+              help="Our tlogs: where the filters' fixes come from. hil: the frames' HIL_GPS; nmea: the NMEA "
+                   "line's bytes the simulator recorded (a flight on --gps nmea, since session 14), decoded as the "
+                   "estimator's serial input decodes them (no vertical speed); auto: nmea when the tlog holds "
+                   "them. Real logs use their own GPS messages.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, params_files, tuning, gps_accel,
-            gyro_cal_s, compass_offsets, gps_delay_s, mag_noise_ut, out_dir, autopilot_dcm, as_json, quiet):
+            gyro_cal_s, compass_offsets, gps_delay_s, mag_noise_ut, out_dir, autopilot_dcm, gps_source, as_json, quiet):
     """Replay FILE (our own .tlog, an ArduPilot .tlog, a DataFlash .bin or a PX4 ULog .ulg) through the estimators.
 
     Our tlogs: RMSE against the recorded truth and a float32 bit-for-bit check against the
@@ -129,7 +135,7 @@ def command(file, attitude, position, skip_s, until_s, fmt, declination_deg, par
     wall0 = time.monotonic()
     try:
         res = replay(file, cfg, skip_s=skip_s, fmt=fmt, progress=progress, until_s=until_s,
-                     autopilot_dcm=autopilot_dcm)
+                     autopilot_dcm=autopilot_dcm, gps=gps_source)
     except (LogFormatError, NothingToScore) as exc:
         click.echo(f"quadsitl replay: {exc}", err=True)
         sys.exit(2)

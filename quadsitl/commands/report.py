@@ -414,7 +414,7 @@ def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
     legend: where the error comes from (take-off, the pre-calibration compass, manoeuvres)."""
     import numpy as np
 
-    from quadsitl.replay_plot import wrap_breaks
+    from quadsitl.replay_plot import fit_to_scored, wrap_breaks
 
     t = d["t_s"]
     m = t >= d["mission_start_s"]
@@ -429,14 +429,12 @@ def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
                     label=f"{f}: RMSE {rms:.2f} (thesis {THESIS_ATT[sc][f][a]:.2f})")
         ax.axvline(d["mission_start_s"], color="0.6", lw=0.6)
         ax.axhline(0.0, color="k", lw=0.5)
-        lim = max(2.0, float(np.nanpercentile(np.abs(np.concatenate(
-            [d["euler_err_deg"][f][m, j] for f in FILTERS])), 99.5)) * 1.2) if m.any() else 5.0
-        ax.set_ylim(-lim, lim)
-        peak = {f: float(np.nanmax(np.abs(d["euler_err_deg"][f][:, j]))) for f in FILTERS}
-        cut = [f"{f} {v:.0f}" for f, v in peak.items() if v > lim]
-        if cut:  # the scale follows the scored errors; say what runs off it rather than hide it
-            ax.text(0.01, 0.97, f"off scale (peak |error|, deg): {', '.join(cut)}", transform=ax.transAxes,
-                    va="top", fontsize=7, color="0.3")
+        # the scale follows the scored errors; what runs off it is named, not hidden
+        errs = {f: d["euler_err_deg"][f][:, j] for f in FILTERS}
+        if m.any():
+            fit_to_scored(ax, [e[m] for e in errs.values()], errs)
+        else:
+            ax.set_ylim(-5.0, 5.0)
         ax.set_ylabel(f"{a} error, deg")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7, ncol=2)

@@ -47,7 +47,13 @@ COSTS_HELP = (
               help="'local' (process pool), 'dask:local' (in-process LocalCluster) or 'dask:ADDRESS' "
                    "(a running dask scheduler, e.g. dask:tcp://10.0.0.5:8786; needs quadsitl[cluster]).")
 @click.option("--resume", is_flag=True, help="Continue OUT/tune_FILTER.json without redoing its trials.")
-@click.option("--method", type=click.Choice(["staged", "de", "both"]), default="both", show_default=True)
+@click.option("--method", type=click.Choice(["staged", "de", "both"]), default="both", show_default=True,
+              help="Search method. 'staged': the thesis's three-stage log-uniform random search (40 % of "
+                   "--trials over the whole box, then 35 % and 25 % in narrower boxes around the best so "
+                   "far). 'de': scipy differential evolution in log10 space over the same box, at most "
+                   "--trials evaluations (whole generations of its population). 'both' (the default): "
+                   "each of the two on its own budget of --trials over the same flights, the better one "
+                   "kept; the progress then counts --trials x 2.")
 @click.option("--duration", type=Finite(min=15.0, max=1e6), default=None,
               help="Flight length, s, finite, 15 to 1e6  [default: the scenario's, 250 s].")
 @click.option("--flights", type=click.IntRange(1, 100), default=2, show_default=True,

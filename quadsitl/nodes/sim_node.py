@@ -281,6 +281,7 @@ class SimNode:
                 t_us = frame_time_usec(frame.imu.t_s)
                 nav = None
                 nmea_bytes = 0
+                serial = []  # the tlog's copy of the NMEA line's bytes (not on the sensor link)
                 if self.nmea is not None and frame.gps is not None:
                     # on the line (drained, when unpaced) before the frame it belongs to is sent;
                     # unpaced, the frame says so: a pty delivers the bytes up to ms later, and a
@@ -288,13 +289,16 @@ class SimNode:
                     data = self.nmea.on_gps(frame.gps)
                     if not self.nmea.line.paced:
                         nmea_bytes = len(data)
+                    if self.tlog is not None:
+                        serial = [encode(self.mav, m)
+                                  for m in hil.encode_serial_gps(self.mav, data, self.nmea.line.baud)]
                 if self.link is not None:
                     datagram, packets = self._encode_frame(frame, nmea_bytes)
                     if self.answers is not None:
                         self.answers.sent(frame.index, t_us)
                     self.link.send(datagram)
                     self.stats.datagrams_sent += 1
-                    self._record(t_us, packets)
+                    self._record(t_us, packets + serial)
                     if self.lockstep:
                         answer, rest = self._await_answer(datagram, t_us, frame.index)
                         if answer is None:
@@ -305,7 +309,7 @@ class SimNode:
                             nav = self._estimate_of(answer, frame.imu.t_s, sim.origin)
                 elif self.tlog is not None:
                     _, packets = self._encode_frame(frame, nmea_bytes)
-                    self._record(t_us, packets)
+                    self._record(t_us, packets + serial)
                 sim.advance(nav)
                 self.stats.frames += 1
                 if self.speed is not None:
