@@ -17,6 +17,31 @@ SCENARIO_HELP = (
 )
 
 
+class Baud(click.ParamType):
+    """A standard serial line rate, baud (what termios and a receiver offer): checked wherever
+    it is given, also when the option it belongs to is not (a value out of range is refused)."""
+
+    name = "baud"
+
+    def convert(self, value, param, ctx):
+        from protocol.serial_link import STANDARD_BAUDS
+
+        if isinstance(value, int) and not isinstance(value, bool):
+            baud = value
+        else:
+            try:
+                baud = int(str(value).strip())
+            except ValueError:
+                self.fail(f"expected an integer baud rate, one of {', '.join(map(str, STANDARD_BAUDS))}; got {value!r}",
+                          param, ctx)
+        if baud not in STANDARD_BAUDS:
+            self.fail(f"expected one of {', '.join(map(str, STANDARD_BAUDS))}; got {baud}", param, ctx)
+        return baud
+
+
+BAUD = Baud()
+
+
 class Speed(click.ParamType):
     """'max' (as fast as possible, lock-step) or a positive real-time factor."""
 
@@ -321,7 +346,7 @@ def nmea_config(rmc: bool, rmc_date, command: str) -> "object":
 @click.option("--nmea", "nmea_spec", default=None,
               help="Also be a Trimble Lassen SQ: write each GPS fix as $GPGGA + $GPVTG to 'pty' (a "
                    "pseudo-terminal whose path is printed first) or a serial device path.")
-@click.option("--baud", type=int, default=4800, show_default=True,
+@click.option("--baud", type=BAUD, default=4800, show_default=True,
               help="NMEA line rate, baud (8N1 = 10 bits a byte: 4800 baud carries 480 bytes/s; a Lassen "
                    "second of GGA+VTG is about 110 bytes). Paced to the line at --speed 1.")
 @nmea_rmc_options

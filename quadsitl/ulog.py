@@ -82,6 +82,33 @@ ULOG_PARAMS = ("EKF2_MAG_DECL", "ATT_MAG_DECL")
 """PX4 parameters a replay uses: the declination its estimator was set to (deg)."""
 
 
+ULOG_HEADER_LEN = 16  # magic (7 B), version, timestamp (uint64)
+ULOG_MSG_TYPES = frozenset(b"BFIMPQARDLCSO")  # the ULog message types (pyulog's and PX4's docs)
+
+
+def ulog_cut_tail(path: str) -> int:
+    """Bytes of a last message the file ends inside (a log cut mid-message), 0 when the last
+    message is whole, or when the message chain cannot be followed to the end (a damaged file:
+    pyulog's own resync counts that). Each ULog message is a 3-byte header (uint16 payload
+    size, uint8 type) and its payload, one after the other from byte 16."""
+    import struct
+
+    with open(path, "rb") as fh:
+        data = fh.read()
+    pos, n = ULOG_HEADER_LEN, len(data)
+    while pos < n:
+        if pos + 3 > n:
+            return n - pos  # even the header is cut
+        size, kind = struct.unpack_from("<HB", data, pos)
+        if kind not in ULOG_MSG_TYPES:
+            return 0  # not a chain we can follow: say nothing
+        end = pos + 3 + size
+        if end > n:
+            return n - pos
+        pos = end
+    return 0
+
+
 def read_ulog(path: str) -> SensorStream:
     """A PX4 ULog file through pyulog: first instances (multi_id 0) only; field mapping and units
     in docs/replay.md ("PX4 ULog (pyulog)")."""
@@ -98,6 +125,7 @@ def read_ulog(path: str) -> SensorStream:
     text = captured.getvalue()
     stats.resyncs = len(_ULOG_SYNC.findall(text))
     stats.skipped_packets = len(_ULOG_CORRUPT.findall(text)) or int(bool(ulog.file_corruption))
+    stats.truncated_tail_bytes = ulog_cut_tail(path)
     if ulog.dropouts:  # the logger's own losses (its buffer overflowed), not damage to the file
         counts["dropout"] = len(ulog.dropouts)
         counts["dropout_ms"] = int(sum(d.duration for d in ulog.dropouts))

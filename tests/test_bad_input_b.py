@@ -532,3 +532,25 @@ def test_an_endpoint_port_out_of_range_is_said_in_the_users_words():
     assert "Endpoint." not in r.stderr and "udpout" not in r.stderr
     r = CliRunner().invoke(main, ["estimate", "--listen", "udp::14560"])
     _one_line_exit_2(r, "expected a host name or address")
+
+
+def test_a_baud_rate_that_no_line_offers_is_refused_even_when_its_option_is_unused():
+    # `sim --baud -1` without --nmea used to warn "ignored" and run, status 0: a value out of
+    # range is refused wherever it is given (README), whether or not its option is used
+    for argv in (["sim", "--baud", "-1", "--duration", "1", "--estimator", "none"],
+                 ["estimate", "--baud", "1234"], ["nmea", "--port", "pty", "--baud", "abc"]):
+        r = CliRunner().invoke(main, argv)
+        assert r.exit_code == 2 and "Invalid value for '--baud'" in r.output, (argv, r.output)
+        assert "4800" in r.output  # the values it could be are said
+
+
+def test_fly_json_says_which_run_it_scores():
+    # a saved `fly --json` had only the figures: nothing said which scenario, seed, filters or GPS
+    # path they came from. `run` carries them (the review of session 14).
+    r = CliRunner().invoke(main, ["fly", "--json", "--quiet", "--duration", "2", "--seed", "4", "--attitude", "suh",
+                                  "--position", "ardupilot", "--tlog", ""])
+    assert r.exit_code == 0, r.output
+    run = json.loads(r.output[r.output.index("{"):])["run"]
+    assert run == {"scenario": "thesis", "seed": 4, "duration_s": 2.0, "control_source": "estimate",
+                   "attitude": ["suh"], "position": "ardupilot", "gps": "hil", "gps_accel": False,
+                   "tuning": "flight", "params_files": [], "tlog": None, "scored_against": "truth"}

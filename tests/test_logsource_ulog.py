@@ -364,3 +364,27 @@ def test_a_field_sample_at_an_imu_time_comes_before_that_imu_sample(tmp_path, mo
         kinds_at.setdefault(e.t_s, []).append(e.kind)
     ties = [v for v in kinds_at.values() if "mag" in v and "imu" in v]
     assert len(ties) == k.size and all(v.index("mag") < v.index("imu") for v in ties)
+
+
+def test_a_cut_ulog_says_so_as_a_cut_dataflash_log_does(tmp_path):
+    # a ULog cut mid-message used to be scored with no word of it (the session-14 review: half of
+    # sample.ulg scored 34.1 s silently); DataFlash logs and tlogs say "a cut file". The message
+    # chain is followed from byte 16 (3-byte headers); the whole file ends on a whole message.
+    from quadsitl.cli import main
+    from quadsitl.ulog import ulog_cut_tail
+
+    path = _real()
+    data = open(path, "rb").read()
+    assert ulog_cut_tail(path) == 0
+    for cut in (2026000, 17, len(data) - 1):
+        part = tmp_path / f"cut{cut}.ulg"
+        part.write_bytes(data[:cut])
+        tail = ulog_cut_tail(str(part))
+        assert 0 < tail < 65536 + 3, (cut, tail)  # a header and at most one uint16-sized payload
+        assert ulog_cut_tail(str(part)) == tail
+        whole = tmp_path / f"whole{cut}.ulg"
+        whole.write_bytes(data[:cut - tail])  # back to the last whole message: nothing cut
+        assert ulog_cut_tail(str(whole)) == 0
+    r = CliRunner().invoke(main, ["replay", str(tmp_path / "cut2026000.ulg"), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "form no whole message (a cut file), dropped" in r.output

@@ -8,7 +8,7 @@ import sys
 
 import click
 
-from quadsitl.cli import Finite, check_output_file, open_gcs_links
+from quadsitl.cli import BAUD, Finite, check_output_file, open_gcs_links
 
 ATTITUDE_HELP = (
     "Attitude filters to run, comma-separated, any subset of dcm,madgwick,suh,ferrarese; the first "
@@ -193,7 +193,7 @@ def build_core_config(attitude: str, position: str, declination: str, gps_accel:
 @click.option("--gps-serial", type=str, default=None,
               help="Take the GPS from NMEA GGA+VTG on this serial device or pty (as `quadsitl sim --nmea` "
                    "prints) instead of HIL_GPS.")
-@click.option("--baud", type=int, default=4800, show_default=True, help="Baud rate of --gps-serial (8N1).")
+@click.option("--baud", type=BAUD, default=4800, show_default=True, help="Baud rate of --gps-serial (8N1).")
 @click.option("--idle-exit", type=Finite(min=0.0, min_open=True), default=None,
               help="Exit after this many wall-clock seconds without a frame (> 0; default: run until stopped).")
 def command(listen, attitude, position, declination, gps_accel, params_files, tuning, gyro_cal_s, compass_offsets,

@@ -192,7 +192,8 @@ def fly_once(sc, attitude, position, declination, gps_accel, control_source, spe
 
 
 def format_table(m: dict, title: str) -> str:
-    lines = [title, f"  {'filter':<10} {'roll':>8} {'pitch':>8} {'yaw':>8}   (attitude RMSE, deg)"]
+    lines = [title, f"  {'filter':<10} {'roll':>8} {'pitch':>8} {'yaw':>8}   (attitude RMSE vs truth, deg, "
+                    f"from {m.get('scored_from_s', 0.0):.1f} s)"]
     for name, r in m["attitude_rmse_deg"].items():
         lines.append(f"  {name:<10} {r['roll']:8.3f} {r['pitch']:8.3f} {r['yaw']:8.3f}")
     if "position_rmse_m" in m:
@@ -288,6 +289,12 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
         click.echo(f"quadsitl fly: {exc}", err=True)
         sys.exit(1)
     main = dict(results[0])
+    # what this run was, so that a saved JSON says which flight it scores
+    main["run"] = {"scenario": sc.name, "seed": int(sc.seed), "duration_s": float(sc.duration_s),
+                   "control_source": control_source, "attitude": list(names), "position": position,
+                   "gps": gps_source, "gps_accel": bool(gps_accel), "tuning": tuning,
+                   "params_files": [str(p) for p in params_files], "tlog": tlog_path or None,
+                   "scored_against": "truth"}
     if each_primary:
         main["tracking_rmse_m_by_primary"] = {r["primary"]: r["tracking_rmse_m"] for r in results}
         # every flight's own figures (each filter flew one): the top level is the first's
@@ -301,8 +308,9 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
     if main.get("primary_switches"):
         primary = ", then ".join(f"{p['primary']} from {p['from_s']:.1f} s" for p in main["primary_switches"])
         primary = primary.replace(" from 0.0 s", "", 1)
-    click.echo(format_table(main, f"{sc.name}: controller on {control_source}, primary {primary}, "
-                                  f"position {position}" + (f", tlog {tlog_path}" if tlog_path else "")))
+    click.echo(format_table(main, f"{sc.name} (seed {sc.seed}): controller on {control_source}, primary {primary}, "
+                                  f"position {position}, GPS {'NMEA serial' if gps_source == 'nmea' else 'HIL_GPS'}"
+                                  + (f", tlog {tlog_path}" if tlog_path else "")))
     if each_primary:
         click.echo("  tracking RMSE by primary filter (m): " + ", ".join(
             f"{k} {v:.3f}" for k, v in main["tracking_rmse_m_by_primary"].items()))

@@ -8,7 +8,8 @@ import time
 
 import click
 
-from quadsitl.cli import DURATION, SEED, Finite, _load_scenario, check_output_file, nmea_config, nmea_rmc_options
+from quadsitl.cli import (BAUD, DURATION, SEED, Finite, _load_scenario, check_output_file, nmea_config,
+                          nmea_rmc_options)
 
 HELP = """Send the simulator's GPS as a Trimble Lassen SQ does: $GPGGA then $GPVTG once a second,
 8N1, on a pseudo-terminal or a serial port, for any NMEA consumer (gpsd, an autopilot, a logger).
@@ -55,7 +56,7 @@ def _speed(ctx, param, value):
 @click.command(name="nmea", help=HELP)
 @click.option("--port", "port", required=True,
               help="'pty' (create a pseudo-terminal and print its slave path) or a serial device path.")
-@click.option("--baud", type=int, default=4800, show_default=True,
+@click.option("--baud", type=BAUD, default=4800, show_default=True,
               help="Line rate in bit/s, 8N1 (standard rates 300..230400).")
 @click.option("--scenario", "scenario_name", default="thesis", show_default=True,
               help="Scenario preset name or TOML file (docs/scenarios.md).")
