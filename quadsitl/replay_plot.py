@@ -19,6 +19,15 @@ MAX_POINTS = 20000  # per curve: a 600 s log at 250 Hz is 150k samples, more tha
 GAP_S = 1.0  # a longer silence in the log is drawn as a gap, not a straight line across it
 
 
+FILTER_COLORS = {"dcm": "tab:orange", "madgwick": "tab:green", "suh": "tab:purple", "ferrarese": "tab:blue"}
+"""One colour per attitude filter in every figure (replay, report): a reader moving between them
+keeps the same key."""
+
+
+def filter_color(name: str):
+    return FILTER_COLORS.get(name)  # None: matplotlib's next colour
+
+
 def _decimate(n: int) -> np.ndarray:
     step = max(1, int(np.ceil(n / MAX_POINTS)))
     return np.arange(0, n, step)
@@ -124,7 +133,7 @@ def plot_replay(res, out_dir) -> list:
         _shade_unscored(ax, t, scored)
         ax.plot(ti, ref_i[:, j], color="k", lw=1.6, label=ref_name)
         for name, e in s["estimate_deg"].items():
-            ax.plot(ti, _broken(ti, np.asarray(e)[idx, j]), lw=0.8, label=name)
+            ax.plot(ti, _broken(ti, np.asarray(e)[idx, j]), lw=0.8, label=name, color=filter_color(name))
         if j < 2:  # roll, pitch: the scored attitude sets the scale (yaw keeps its +-180)
             series = {ref_name: ref[:, j], **{n: np.asarray(e)[:, j] for n, e in s["estimate_deg"].items()}}
             fit_to_scored(ax, [v[scored] for v in series.values()], series, symmetric=False, what="extreme")
@@ -140,7 +149,7 @@ def plot_replay(res, out_dir) -> list:
         for name, e in s["estimate_deg"].items():
             d = (np.asarray(e)[:, j] - ref[:, j] + 180.0) % 360.0 - 180.0
             rms = res.attitude_rmse_deg[name][axes_names[j]]
-            ax.plot(ti, _broken(ti, d[idx]), lw=0.8, label=f"{name} (RMS {rms:.2f})")
+            ax.plot(ti, _broken(ti, d[idx]), lw=0.8, label=f"{name} (RMS {rms:.2f})", color=filter_color(name))
             errs[name] = d
         fit_to_scored(ax, [e[scored] for e in errs.values()], errs)
         ax.axhline(0.0, color="k", lw=0.6)
@@ -160,7 +169,7 @@ def plot_replay(res, out_dir) -> list:
             ax.plot(ti, _broken(ti, np.asarray(ap["reference_deg"])[idx, j]), color="k", lw=1.6,
                     label=f"ArduPilot's DCM ({ap_ref})")
             rms = res.autopilot_dcm["attitude_rmse_deg"][axes_names[j]]
-            ax.plot(ti, _broken(ti, np.asarray(ap["estimate_deg"])[idx, j]), lw=0.8, color="tab:blue",
+            ax.plot(ti, _broken(ti, np.asarray(ap["estimate_deg"])[idx, j]), lw=0.8, color=filter_color("dcm"),
                     label=f"our DCM as the autopilot's (RMS {rms:.2f})")
             if j < 2:
                 m = np.asarray(ap["scored"], bool)

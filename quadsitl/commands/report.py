@@ -327,7 +327,7 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from quadsitl.replay_plot import wrap_breaks
+    from quadsitl.replay_plot import filter_color, wrap_breaks
 
     os.makedirs(out_dir, exist_ok=True)
     paths = []
@@ -338,7 +338,7 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
             for j, a in enumerate(AXES):
                 ax = axs[i, j]
                 ax.plot(t, wrap_breaks(d["euler_true_deg"][:, j]), "k-", lw=1.0, label="true")
-                ax.plot(t, wrap_breaks(d["euler_est_deg"][f][:, j]), "r--", lw=0.8, label=f)
+                ax.plot(t, wrap_breaks(d["euler_est_deg"][f][:, j]), "--", lw=0.8, label=f, color=filter_color(f))
                 ax.axvline(d["mission_start_s"], color="0.6", lw=0.6)
                 ax.set_ylabel(f"{f} {a}, deg")
                 if i == 0:
@@ -414,18 +414,17 @@ def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
     legend: where the error comes from (take-off, the pre-calibration compass, manoeuvres)."""
     import numpy as np
 
-    from quadsitl.replay_plot import fit_to_scored, wrap_breaks
+    from quadsitl.replay_plot import filter_color, fit_to_scored, wrap_breaks
 
     t = d["t_s"]
     m = t >= d["mission_start_s"]
     fig, axs = plt.subplots(3, 1, figsize=(13, 8.5), sharex=True)
-    colors = {"dcm": "tab:orange", "madgwick": "tab:green", "suh": "tab:purple", "ferrarese": "tab:blue"}
     for j, a in enumerate(AXES):
         ax = axs[j]
         for f in FILTERS:
             e = d["euler_err_deg"][f][:, j]
             rms = float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else float("nan")
-            ax.plot(t, wrap_breaks(e), "-", lw=0.7, color=colors[f],
+            ax.plot(t, wrap_breaks(e), "-", lw=0.7, color=filter_color(f),
                     label=f"{f}: RMSE {rms:.2f} (thesis {THESIS_ATT[sc][f][a]:.2f})")
         ax.axvline(d["mission_start_s"], color="0.6", lw=0.6)
         ax.axhline(0.0, color="k", lw=0.5)
