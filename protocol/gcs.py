@@ -355,6 +355,10 @@ DEFAULT_RATES_HZ = {
 
 MAX_RATE_HZ = 500.0
 HEARTBEAT_PERIOD_S = 1.0
+PARAM_INDEX_UNSOLICITED = 65535
+"""param_index of a PARAM_VALUE no request asked for (-1 as the uint16 field carries it), as
+ArduPilot's GCS::send_parameter_value sends a change made on board: a ground station must not
+count it as one of the list it is about to fetch (MAVProxy then never asks for the list)."""
 PARAM_LIST_RATE_HZ = 100.0  # PARAM_VALUEs per second while answering PARAM_REQUEST_LIST
 PARAM_LIST_MAX_PER_TICK = 10
 
@@ -576,10 +580,11 @@ class VehicleFace:
 
     # params
 
-    def _param_value(self, index: int):
+    def _param_value(self, index: int, wire_index: int | None = None):
         spec = self.params.spec_at(index)
         return M.MAVLink_param_value_message(
-            spec.name.encode("ascii"), float(self.params.value_at(index)), spec.type, len(self.params), index
+            spec.name.encode("ascii"), float(self.params.value_at(index)), spec.type, len(self.params),
+            index if wire_index is None else wire_index,
         )
 
     def _on_param_request_list(self, msg, now_s):
@@ -758,7 +763,7 @@ class VehicleFace:
     def param_value_packet(self, name: str) -> bytes:
         """PARAM_VALUE of ``name`` with the value in force: the bridge announces a set it had to
         undo (docs/gcs.md), so a ground station never keeps a value the vehicle does not hold."""
-        return self._out(self._param_value(self.params.index(name)))
+        return self._out(self._param_value(self.params.index(name), PARAM_INDEX_UNSOLICITED))
 
     def _answer_with(self, msg, name: str) -> list[bytes]:
         """ACK then the message, or ACK FAILED if it cannot be built yet (no snapshot / no home)."""

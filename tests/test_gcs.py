@@ -378,7 +378,7 @@ def test_a_value_the_owner_refuses_is_answered_with_the_value_in_force():
     # an owner that had to undo a change puts the value back and announces it
     table.restore("AHRS_PRIMARY", 1)
     r = gcs.decode([face.param_value_packet("AHRS_PRIMARY")])
-    assert [(m.param_id, m.param_value, m.param_index) for m in r] == [("AHRS_PRIMARY", 1.0, 0)]
+    assert [(m.param_id, m.param_value, m.param_index) for m in r] == [("AHRS_PRIMARY", 1.0, 65535)]
     assert changes == [("AHRS_PRIMARY", 2)]  # a restore is no change request
 
 

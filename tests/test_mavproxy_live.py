@@ -53,6 +53,11 @@ def test_mavproxy_flies_along_and_sets_parameters(tmp_path):
 
     try:
         wait_for("Detected vehicle 1:1", 15.0)
+        # the list asked for and sent whole: the banner answers PARAM_REQUEST_LIST only (session 14:
+        # an unprompted PARAM_VALUE of COMPASS_DEC at the first fix carried a list index, so MAVProxy
+        # took it for the list's start and read the others one by one, never asking for the list;
+        # it printed "Received 11 parameters" all the same)
+        wait_for("AP: quadsitl estimator V", 12.0)
         # AHRS_PRIMARY, COMPASS_DEC, COMPASS_OFS_X/Y/Z, 4 DCM gains, 2 Madgwick gains
         wait_for("Received 11 parameters", 12.0)
         send("status ATTITUDE")
