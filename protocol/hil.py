@@ -196,7 +196,7 @@ def encode_serial_gps(mav: MAVLink, data: bytes, baud: int) -> list:
     del mav
     if not isinstance(data, (bytes, bytearray)):
         raise ValueError(f"data must be bytes, got {type(data).__name__}")
-    if not (isinstance(baud, int) and 0 < baud < 2**32):
+    if isinstance(baud, bool) or not (isinstance(baud, int) and 0 < baud < 2**32):
         raise ValueError(f"baud must be an int in [1, 2^32), got {baud!r}")
     out = []
     for k in range(0, len(data), SERIAL_GPS_CHUNK):
@@ -215,8 +215,7 @@ def serial_gps_bytes(msg) -> bytes | None:
     if not msg.flags & dialect.SERIAL_CONTROL_FLAG_REPLY:
         return None
     n = max(0, min(int(msg.count), SERIAL_GPS_CHUNK))
-    data = msg.data
-    return bytes(data[:n]) if not isinstance(data, (bytes, bytearray)) else bytes(data[:n])
+    return bytes(msg.data[:n])  # a list of ints or bytes, as the dialect decodes it
 
 
 # ----------------------------------------------------------------------------- HIL_GPS

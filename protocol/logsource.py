@@ -112,6 +112,9 @@ class HilRecording:
     # s from the first frame at which the flight's plan starts its mission (take-off and
     # settling done): the simulator's NAMED_VALUE_FLOAT MIS_START; None in older tlogs
     mission_start_s: float | None = None
+    # NMEA_B markers (hil.NMEA_SECOND_NAME): the seconds a lock-step simulator wrote to its
+    # unpaced NMEA line; 0 with NMEA bytes in the frames means a paced line (real time)
+    nmea_marked_seconds: int = 0
 
     kind = "hil-tlog"
 
@@ -144,6 +147,8 @@ def _read_hil(path: str, records) -> HilRecording:
     origin = None
     mission_start = None
     serial: dict[int, bytearray] = {}  # record time (= frame time) -> NMEA line bytes
+    marked = 0  # NMEA_B markers: seconds written to an unpaced (lock-step) line
+    repeated = None  # the time of a frame seen again (a resend, two flights in one file)
     counts = stats.counts
     for t_rec, msg in records:
         t = msg.get_type()
@@ -151,7 +156,15 @@ def _read_hil(path: str, records) -> HilRecording:
             data = hil.serial_gps_bytes(msg)
             if data is None:
                 continue
+            if repeated is not None and int(t_rec) == repeated:
+                # the line's bytes of a frame already read: not twice
+                counts["SERIAL_CONTROL_repeated"] = counts.get("SERIAL_CONTROL_repeated", 0) + 1
+                continue
             serial.setdefault(int(t_rec), bytearray()).extend(data)
+        elif t == "NAMED_VALUE_INT":
+            if not hil.is_nmea_second(msg):
+                continue
+            marked += 1
         elif t == "NAMED_VALUE_FLOAT":
             name = msg.name.decode("ascii", "replace") if isinstance(msg.name, bytes) else msg.name
             if name.split("\0", 1)[0] == hil.MISSION_START_NAME and mission_start is None and math.isfinite(msg.value):
@@ -162,7 +175,9 @@ def _read_hil(path: str, records) -> HilRecording:
             key = int(msg.time_usec)
             if key in frames:
                 stats.duplicate_frames += 1
+                repeated = key
                 continue
+            repeated = None
             try:
                 imu, mag, baro, reset = hil.decode_hil_sensor(msg)
             except hil.HilDecodeError:
@@ -208,10 +223,11 @@ def _read_hil(path: str, records) -> HilRecording:
             j = bisect.bisect_left(keys, t_rec)
             if j < len(ordered):
                 ordered[j].nmea += bytes(serial[t_rec])
-            else:
-                stats.skipped_packets += 1  # after the last frame: nothing read it
+            else:  # after the last frame: nothing read it
+                counts["SERIAL_CONTROL_after_last_frame"] = (counts.get("SERIAL_CONTROL_after_last_frame", 0)
+                                                             + -(-len(serial[t_rec]) // hil.SERIAL_GPS_CHUNK))
     return HilRecording(path=path, frames=ordered, answers=answers, stats=stats, origin=origin,
-                        mission_start_s=mission_start)
+                        mission_start_s=mission_start, nmea_marked_seconds=marked)
 
 
 # ------------------------------------------------------------------------------ real logs

@@ -193,6 +193,9 @@ def stop_on_sigint(node, hits: list):
     def _on_sigint(signum, frame):
         hits.append(signum)
         if len(hits) > 1:
+            # at once, and the last one that may interrupt: the node's exit (decoding the answers
+            # kept raw) and the caller's scoring must not be cut short by a third
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
             raise KeyboardInterrupt
         node.stop()
 
@@ -202,11 +205,13 @@ def stop_on_sigint(node, hits: list):
     try:
         yield
     finally:
-        if old is not None and hits:  # stopped by Ctrl-C: further ones must not cost the scores
+        if old is not None and hits and click.get_current_context(silent=True) is not None:
+            # stopped by Ctrl-C inside a command: further ones must not cost the scores; the
+            # handler comes back when the command ends (quadsitl.progress.ignore_further_interrupts)
             from quadsitl.progress import ignore_further_interrupts
 
             ignore_further_interrupts(previous=old)
-        elif old is not None:
+        elif old is not None:  # outside a command, nothing would put it back later: now
             signal.signal(signal.SIGINT, old)
 
 

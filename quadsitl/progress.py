@@ -114,8 +114,11 @@ def ignore_further_interrupts(previous=None) -> None:
     import signal
 
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
-        return  # already ignored (by an earlier call, or by the parent): the restore is in place
-    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if previous is None:
+            return  # already ignored (by an earlier call, or by the parent): the restore is in place
+        before = signal.SIG_IGN  # a caller's handler set it (stop_on_sigint's second Ctrl-C)
+    else:
+        before = signal.signal(signal.SIGINT, signal.SIG_IGN)
     previous = before if previous is None else previous
     ctx = click.get_current_context(silent=True)
     if RESTORE_SIGINT_ON_CLOSE and ctx is not None and previous is not None:  # None: a C handler

@@ -227,8 +227,12 @@ def replay_hil(rec: HilRecording, config: CoreConfig, skip_s: float = 0.0, progr
                if gps_in is not None else "; a flight on --gps nmea recorded before session 14 took its fixes "
                "from the serial line, which its tlog does not hold"))
     if gps_in is not None:
+        paced = getattr(rec, "nmea_marked_seconds", 0) == 0
         notes.append(f"GPS from the NMEA line the tlog recorded ({gps_in.fixes} GGA + VTG seconds decoded as the "
                      "estimator's serial input does; HIL_GPS not used; --gps hil for those)"
+                     + ("; the line was paced (a real-time flight: no lock-step markers), so the live estimator "
+                        "read each second as the line delivered it, up to a second later, where this replay "
+                        "fuses it on the frame it was written before: an approximation" if paced else "")
                      + (f"; {'; '.join(gps_notes)}" if gps_notes else "")
                      + (f"; line errors {dict(gps_in.errors)}" if gps_in.errors else ""))
     compared = int(np.sum(scored)) if n else 0
@@ -601,7 +605,12 @@ def replay(path, core_config: CoreConfig | None = None, skip_s: float | None = N
     real logs have their own GPS messages).  Raises
     :class:`protocol.logsource.LogFormatError` for a missing file or a file of the wrong kind."""
     cfg = core_config if core_config is not None else CoreConfig()
+    if gps not in GPS_SOURCES:
+        raise ValueError(f"gps: expected one of {', '.join(GPS_SOURCES)}, got {gps!r}")
     rec = open_recording(path, fmt)
+    if gps != "auto" and not isinstance(rec, HilRecording):
+        raise LogFormatError(f"{path}: --gps {gps}: only for our own tlogs (a {rec.kind} log's GPS comes from "
+                             "its own GPS messages)")
     if isinstance(rec, HilRecording):
         span = rec.frames[-1].imu.t_s - rec.frames[0].imu.t_s if rec.frames else 0.0
         skip, note = 0.0 if skip_s is None else float(skip_s), None

@@ -553,4 +553,6 @@ def test_fly_json_says_which_run_it_scores():
     run = json.loads(r.output[r.output.index("{"):])["run"]
     assert run == {"scenario": "thesis", "seed": 4, "duration_s": 2.0, "control_source": "estimate",
                    "attitude": ["suh"], "position": "ardupilot", "gps": "hil", "gps_accel": False,
-                   "tuning": "flight", "params_files": [], "tlog": None, "scored_against": "truth"}
+                   "tuning": "flight", "params_files": [], "declination": "auto", "gyro_cal_s": 2.0,
+                   "compass_offsets": None, "gps_delay_s": 0.0, "speed": None, "placement": "none",
+                   "tlog": None, "scored_against": "truth"}

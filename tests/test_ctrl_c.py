@@ -64,6 +64,42 @@ def test_a_second_ctrl_c_inside_a_frame_still_scores_the_flight(tmp_path, monkey
     assert signal.getsignal(signal.SIGINT) is before
 
 
+def test_a_second_ctrl_c_while_the_answers_are_decoded_still_scores_every_filter(tmp_path, monkeypatch):
+    # the first Ctrl-C stops the flight; the run's exit then decodes every answer the lock-step
+    # loop kept raw (the other filters' estimates: ~3 s for a 250 s flight). A second Ctrl-C
+    # there used to cut that decoding short and the flight was scored with some filters missing
+    # (`attitude_rmse_deg: {}`, status 130: the session-14 review). The decoding is now finished
+    # whole, and a third Ctrl-C cannot interrupt it.
+    from quadsitl.nodes.sim_node import AnswerLog
+    from sitl.simulation import Simulation
+
+    real_advance, real_finalize = Simulation.advance, AnswerLog.finalize
+    calls = []
+
+    def advance(self, nav=None):
+        if self.t_s >= 13.6 and not getattr(self, "_hit", False):
+            self._hit = True
+            os.kill(os.getpid(), signal.SIGINT)  # the first: stop after this frame
+        return real_advance(self, nav)
+
+    def finalize(self, decoder=None):
+        calls.append(len(self.pending))
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGINT)  # the second, as the decoding starts
+            os.kill(os.getpid(), signal.SIGINT)  # and a third
+        return real_finalize(self, decoder)
+
+    monkeypatch.setattr(Simulation, "advance", advance)
+    monkeypatch.setattr(AnswerLog, "finalize", finalize)
+    r = CliRunner().invoke(main, ["fly", "--json", "--quiet", "--duration", "20", "--tlog", str(tmp_path / "f.tlog"),
+                                  "--attitude", "dcm,madgwick,suh"])
+    assert r.exit_code == 130, r.output
+    doc = json.loads(r.output[r.output.index("{"):])
+    assert calls[0] > 0 and len(calls) == 2  # interrupted once with answers pending, then done again
+    assert sorted(doc["attitude_rmse_deg"]) == ["dcm", "madgwick", "suh"]
+    assert all(v == v for f in doc["attitude_rmse_deg"].values() for v in f.values())
+
+
 def test_the_console_program_keeps_ctrl_c_ignored_to_its_exit(tmp_path):
     # the console program (`quadsitl`, quadsitl.cli.entry): after an interrupted report, SIGINT
     # must still be ignored when the interpreter exits. The check runs in an atexit hook, the

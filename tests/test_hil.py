@@ -375,3 +375,32 @@ def test_serial_gps_records_round_trip_and_reach_their_frame(tmp_path):
     w.close()
     rec = open_log(str(path))
     assert [f.nmea for f in rec.frames] == [b"", second, b""]
+
+
+def test_serial_gps_bytes_of_a_repeated_frame_are_not_read_twice(tmp_path):
+    # two recordings of the same flight in one file (`cat a.tlog b.tlog`): the second copy of a
+    # frame is dropped as a duplicate, and so are the line's bytes recorded with it (they used to
+    # be appended: 216 B on a frame that carried 108, the second flight's fix fused with the
+    # first's IMU). Marked seconds (NMEA_B) are counted: none means a paced line.
+    from protocol.logsource import open_log
+    from protocol.mavlink import encode, make_mav
+    from protocol.tlog import TlogWriter
+    from quadsitl.samples import ImuSample
+
+    mav = make_mav(1, 1)
+    path = tmp_path / "twice.tlog"
+    w = TlogWriter(str(path))
+    for copy in (b"A", b"B"):
+        for k in range(2):
+            t_us = 4000 * (k + 1)
+            imu = ImuSample(t_s=t_us * 1e-6, gyro_b=np.zeros(3), accel_b=np.array([0.0, 0.0, -9.81]))
+            w.write(t_us, encode(mav, hil.encode_hil_sensor(mav, imu, None, None, t_us)))
+            w.write(t_us, encode(mav, hil.encode_nmea_second(mav, 80, t_us)))
+            for r in hil.encode_serial_gps(mav, copy * 80, 4800):
+                w.write(t_us, encode(mav, r))
+    w.close()
+    rec = open_log(str(path))
+    assert [f.nmea for f in rec.frames] == [b"A" * 80, b"A" * 80]
+    assert rec.stats.duplicate_frames == 2
+    assert rec.stats.counts["SERIAL_CONTROL_repeated"] == 4  # 2 frames x 2 records
+    assert rec.nmea_marked_seconds >= 2

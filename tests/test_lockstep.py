@@ -486,3 +486,41 @@ def test_the_primary_a_ground_station_switched_to_is_found_in_the_answers():
     assert primary_switches(log, ("dcm", "ferrarese")) == [(0, "dcm"), (2, "ferrarese")]
     log.attitude[1] = {0: qa, 1: qa}
     assert primary_switches(log, ("dcm", "ferrarese")) == [(0, "dcm")]
+
+
+def test_the_tlogs_copy_of_the_nmea_line_leaves_the_sensor_link_unchanged(tmp_path):
+    # the NMEA line's bytes kept in the tlog (SERIAL_CONTROL) are encoded by their own component
+    # (the GPS, 220) with its own sequence: the datagrams on the sensor link are the same bytes
+    # whether a tlog is kept or not (session 14's review: they took two of the link's sequence
+    # numbers per GPS second, so the link's bytes depended on --tlog), and in the tlog each
+    # component's sequence runs without a gap
+    from protocol.tlog import TlogReader, TlogWriter
+    from quadsitl.nodes.nmea_out import attach_nmea
+
+    class Capture:
+        def __init__(self):
+            self.sent = []
+
+        def send(self, data):
+            self.sent.append(bytes(data))
+
+    def run(tlog_path):
+        nmea, _ = attach_nmea("pty", 4800, paced=False)
+        link = Capture()
+        tlog = TlogWriter(str(tlog_path)) if tlog_path else None
+        try:
+            SimNode(Simulation(scenario(duration=3.0)), link=link, tlog=tlog, lockstep=False, nmea=nmea).run()
+        finally:
+            nmea.close()
+            if tlog is not None:
+                tlog.close()
+        return link.sent
+
+    with_tlog, without = run(tmp_path / "s.tlog"), run(None)
+    assert with_tlog == without and len(with_tlog) == 750
+    seqs = {}
+    for _, msg in TlogReader(str(tmp_path / "s.tlog")):
+        seqs.setdefault(msg.get_srcComponent(), []).append(msg.get_seq())
+    assert sorted(seqs) == [51, 220] and len(seqs[220]) == 6  # 3 GPS seconds, two records each
+    for comp, s in seqs.items():
+        assert all((b - a) % 256 == 1 for a, b in zip(s, s[1:])), comp

@@ -446,3 +446,15 @@ def test_replay_figures_are_scaled_to_the_scored_window(tmp_path):
     assert any("off scale" in tx.get_text() and "dcm 150" in tx.get_text() for tx in att.axes[0].texts)
     for f in figs:
         real_close(f)
+
+
+def test_replay_gps_choice_is_for_our_tlogs_only(tmp_path):
+    # `replay LOG.bin --gps nmea` was silently ignored (exit 0): the choice is about our tlogs'
+    # two GPS paths, so on a real log it is refused, as it is on a tlog holding no line bytes
+    from quadsitl.replay import replay
+
+    path = _real("dronekit_la_log171.bin")
+    r = CliRunner().invoke(main, ["replay", path, "--gps", "nmea"])
+    assert r.exit_code == 2 and "only for our own tlogs" in r.output, r.output
+    with pytest.raises(ValueError, match="gps: expected one of auto, hil, nmea"):
+        replay(path, gps="bogus")

@@ -177,6 +177,8 @@ def fly_once(sc, attitude, position, declination, gps_accel, control_source, spe
                 stats = node.run()
         except KeyboardInterrupt:  # a second Ctrl-C: at once, inside the frame in hand
             stats = node.stats
+            if node.answers is not None:  # or inside the run's exit, decoding the answers kept raw:
+                node.answers.finalize()  # again, whole (SIGINT is ignored from the second one on)
     finally:
         if link is not None:
             link.close()
@@ -293,8 +295,10 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
     main["run"] = {"scenario": sc.name, "seed": int(sc.seed), "duration_s": float(sc.duration_s),
                    "control_source": control_source, "attitude": list(names), "position": position,
                    "gps": gps_source, "gps_accel": bool(gps_accel), "tuning": tuning,
-                   "params_files": [str(p) for p in params_files], "tlog": tlog_path or None,
-                   "scored_against": "truth"}
+                   "params_files": [str(p) for p in params_files], "declination": declination,
+                   "gyro_cal_s": float(gyro_cal_s), "compass_offsets": str(compass_offsets) if compass_offsets else None,
+                   "gps_delay_s": float(gps_delay_s), "speed": speed, "placement": placement,
+                   "tlog": tlog_path or None, "scored_against": "truth"}
     if each_primary:
         main["tracking_rmse_m_by_primary"] = {r["primary"]: r["tracking_rmse_m"] for r in results}
         # every flight's own figures (each filter flew one): the top level is the first's

@@ -73,7 +73,7 @@ def _fmt(x: float) -> str:
                    "seeded from it) and score it against it.")
 @click.option("--gps", "gps_source", type=click.Choice(["auto", "hil", "nmea"]), default="auto", show_default=True,
               help="Our tlogs: where the filters' fixes come from. hil: the frames' HIL_GPS; nmea: the NMEA "
-                   "line's bytes the simulator recorded (a flight on --gps nmea, since session 14), decoded as the "
+                   "line's bytes the simulator recorded (a flight on --gps nmea), decoded as the "
                    "estimator's serial input decodes them (no vertical speed); auto: nmea when the tlog holds "
                    "them. Real logs use their own GPS messages.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")

@@ -74,6 +74,7 @@ def _decimate(res, step):
         "gps_t_s": res.gps_t_s, "gps_p_n": res.gps_p_n, "gps_v_n": res.gps_v_n,
         "mission_start_s": res.mission_start_s,
         "gps_rejected_t_s": res.gps_rejected_t_s, "gps_reset_t_s": res.gps_reset_t_s,
+        "max_gps_rejects": _max_rejects(res.config),
     }
 
 
@@ -263,7 +264,7 @@ def render_text(summary: dict) -> str:
         out.append("")
         # the thesis has one table 3.4, of its nominal run: no thesis column beside bias x10
         nominal = sc == "thesis"
-        out.append(f"Table 3.4, position RMSE, m (ours" + (" | thesis" if nominal else "; the thesis has no "
+        out.append("Table 3.4, position RMSE, m (ours" + (" | thesis" if nominal else "; the thesis has no "
                    "bias x10 position table") + f") - {SCENARIO_LABELS[sc].split(',')[0]}")
         out.append(f"{'method':10s} " + " ".join(f"{a:>7s}" for a in PAXES)
                    + (" | " + " ".join(f"{a:>7s}" for a in PAXES) if nominal else ""))
@@ -360,8 +361,9 @@ def make_plots(plot_data: dict, out_dir: str) -> list:
             for j, a in enumerate(PAXES):
                 ax = axs[j]
                 ax.plot(d["gps_t_s"], d[f"gps_{kind}_n"][:, j], ".", color="tab:green", ms=3, label="GPS alone")
-                ax.plot(t, d[f"{kind}_ardupilot"][:, j], "-", color="tab:orange", lw=0.8, label="ArduPilot-style")
-                ax.plot(t, d[f"{kind}_kalman"][:, j], "-", color="tab:blue", lw=0.8, label="Kalman")
+                # not the attitude filters' colours (FILTER_COLORS): these are the position filters
+                ax.plot(t, d[f"{kind}_ardupilot"][:, j], "-", color="tab:brown", lw=0.8, label="ArduPilot-style")
+                ax.plot(t, d[f"{kind}_kalman"][:, j], "-", color="tab:cyan", lw=0.8, label="Kalman")
                 # the truth on top, thin enough to show what lies under it
                 ax.plot(t, d[f"{kind}_true"][:, j], "k-", lw=0.9, alpha=0.8, label="true", zorder=3)
                 ax.axvline(d["mission_start_s"], color="0.6", lw=0.6)
@@ -394,10 +396,12 @@ def _mark_gps_events(ax, d: dict) -> None:
         ax.axvline(ts, color="tab:red", lw=0.8, ls="--", label="Kalman reset onto the fix" if k == 0 else None)
 
 
-def _max_rejects() -> int:
+def _max_rejects(config=None) -> int:
+    """The Kalman filter's refusals in a row before it resets onto the fix, as the flight ran it."""
     from estimators.position_kalman import Params
 
-    return Params().max_gps_rejects
+    p = (getattr(config, "params", None) or {}).get("kalman")
+    return (p if isinstance(p, Params) else Params()).max_gps_rejects
 
 
 def _gps_events_note(d: dict) -> str:
@@ -405,7 +409,8 @@ def _gps_events_note(d: dict) -> str:
     if not len(rej) and not len(rst):
         return ""
     return (f"Kalman filter: {len(rej)} GPS fix(es) refused by its innovation gate (red ticks), "
-            f"{len(rst)} reset(s) onto the fix that made {_max_rejects()} refusals in a row (red dashed)")
+            f"{len(rst)} reset(s) onto the fix that made {d.get('max_gps_rejects', _max_rejects())} refusals in a row "
+            "(red dashed)")
 
 
 def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:

@@ -140,6 +140,9 @@ class SimNode:
         self.resend_s = resend_s
         self.control_source = control_source
         self.mav = make_mav(SIM_SYSTEM_ID, SIM_COMPONENT_ID)
+        # the tlog's copy of the NMEA line: its own component (the GPS) and sequence, so that
+        # the sensor link's sequence, and so its bytes, do not depend on whether a tlog is kept
+        self._serial_mav = make_mav(SIM_SYSTEM_ID, dialect.MAV_COMP_ID_GPS)
         self._decoder = Decoder()
         self._answer_datagram = b""  # the datagram the last answer came in (wire order, for the tlog)
         self.stats = SimRunStats()
@@ -290,8 +293,8 @@ class SimNode:
                     if not self.nmea.line.paced:
                         nmea_bytes = len(data)
                     if self.tlog is not None:
-                        serial = [encode(self.mav, m)
-                                  for m in hil.encode_serial_gps(self.mav, data, self.nmea.line.baud)]
+                        serial = [encode(self._serial_mav, m)
+                                  for m in hil.encode_serial_gps(self._serial_mav, data, self.nmea.line.baud)]
                 if self.link is not None:
                     datagram, packets = self._encode_frame(frame, nmea_bytes)
                     if self.answers is not None:
