@@ -477,12 +477,17 @@ def test_worker_pool_ignores_a_second_ctrl_c_while_it_stops_its_workers():
             ignore_further_interrupts()  # the commands call it again: harmless
             seen.append(signal.getsignal(signal.SIGINT))
 
-    before = signal.getsignal(signal.SIGINT)
-    assert before is not signal.SIG_IGN
-    r = CliRunner().invoke(probe, [])
-    assert r.exit_code == 0, r.output
-    assert seen == [signal.SIG_IGN, signal.SIG_IGN]
-    assert signal.getsignal(signal.SIGINT) is before
+    # a runner started in the background by a shell inherits SIGINT ignored: give the test the
+    # handler an interactive Python has, and put back whatever was there
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        before = signal.getsignal(signal.SIGINT)
+        r = CliRunner().invoke(probe, [])
+        assert r.exit_code == 0, r.output
+        assert seen == [signal.SIG_IGN, signal.SIG_IGN]
+        assert signal.getsignal(signal.SIGINT) is before
+    finally:
+        signal.signal(signal.SIGINT, inherited)
 
 
 def test_broad_refuses_trials_without_any_motion_phase_before_work(tmp_path, monkeypatch):

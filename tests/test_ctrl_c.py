@@ -121,6 +121,8 @@ def test_the_console_program_keeps_ctrl_c_ignored_to_its_exit(tmp_path):
 
         rep.fly_one = interrupted
         atexit.register(at_exit)
+        # as an interactive start has it (a runner in the background inherits SIGINT ignored)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         sys.argv = ["quadsitl", "report", "--seeds", "1", "--workers", "1", "--no-plots",
                     "--out", {str(tmp_path)!r}]
         cli.entry()
