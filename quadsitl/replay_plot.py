@@ -87,8 +87,13 @@ def fit_to_scored(ax, scored_values, all_values: dict, symmetric: bool = True, f
     for name, v in all_values.items():
         v = np.asarray(v, float)
         v = v[np.isfinite(v)]
-        if v.size and (v.max() > hi or v.min() < lo):
-            cut.append(f"{name} {max(abs(v.max()), abs(v.min())) if symmetric else (v.max() if v.max() > hi else v.min()):.0f}")
+        if not v.size or lo <= v.min() <= v.max() <= hi:
+            continue
+        if symmetric:
+            shown = np.abs(v).max()
+        else:  # the value farthest beyond the scale, with its sign
+            shown = v.max() if v.max() - hi >= lo - v.min() else v.min()
+        cut.append(f"{name} {shown:.0f}")
     if cut:
         ax.text(0.01, 0.97, f"off scale ({f'peak |{what}|' if symmetric else what}, deg): {', '.join(cut)}",
                 transform=ax.transAxes, va="top", fontsize=7, color="0.3")
