@@ -27,7 +27,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from estimators.base import check_dt, check_gps_delay
 from estimators.base import is_real, plain_numbers
@@ -225,8 +225,10 @@ class PositionKalman(PositionFilterState):
         if not isinstance(self.params, Params):
             raise TypeError(f"params must be a position_kalman.Params, got {type(self.params).__name__}")
         pr = self.params
-        self._chi2_gps = float(chi2.ppf(pr.gate_probability, 6))
-        self._chi2_baro = float(chi2.ppf(pr.gate_probability, 1))
+        # chi-square quantiles, 2 P^-1(k/2, p) (what scipy.stats.chi2.ppf computes, without the
+        # 0.5 s import of scipy.stats in every process that builds a filter)
+        self._chi2_gps = float(2.0 * gammaincinv(3.0, pr.gate_probability))
+        self._chi2_baro = float(2.0 * gammaincinv(0.5, pr.gate_probability))
         self._p = [0.0, 0.0, 0.0]
         self._v = [0.0, 0.0, 0.0]
         self._P00 = [0.0, 0.0, 0.0]

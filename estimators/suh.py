@@ -635,12 +635,12 @@ class SuhFilter(HeadingAge):
             self._counters["covariance_reset"] += 1
             return self._q.copy()
 
-        if not (np.all(np.isfinite(self._P)) and np.all(np.isfinite(self._q))):
+        if not (np.isfinite(self._P).all() and np.isfinite(self._q).all()):
             # unreachable with finite inputs of physical size and positive noise; the last guard of
             # "the state never becomes non-finite"
             self._counters["covariance_reset"] += 1
             self._P = self._P0.copy()
-            if not np.all(np.isfinite(self._q)):
+            if not np.isfinite(self._q).all():
                 self._q = IDENTITY_Q.copy()
         return self._q.copy()
 

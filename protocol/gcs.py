@@ -479,6 +479,7 @@ class _Channel:
     param_last_s: float | None = None
     outbox: list = field(default_factory=list)
     sensors_healthy: bool | None = None  # the sensor health last said on this link
+    home_said: tuple | None = None  # the home (origin) last announced on this link
 
 
 class VehicleFace:
@@ -1010,6 +1011,10 @@ class VehicleFace:
                 units.deg_to_e7(lat0), units.deg_to_e7(lon0), units.m_to_mm(alt0),
                 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, s.time_boot_ms * 1000,
             )
+        if name == "GPS_GLOBAL_ORIGIN":
+            lat0, lon0, alt0 = s.origin
+            return M.MAVLink_gps_global_origin_message(
+                units.deg_to_e7(lat0), units.deg_to_e7(lon0), units.m_to_mm(alt0), s.time_boot_ms * 1000)
         raise KeyError(name)
 
     def _sys_status(self, s: VehicleSnapshot):
@@ -1051,6 +1056,13 @@ class VehicleFace:
                 sev = M.MAV_SEVERITY_INFO if healthy else M.MAV_SEVERITY_WARNING
                 out.append(self._out(M.MAVLink_statustext_message(sev, text.encode("ascii"))))
             ch.sensors_healthy = healthy
+            if snapshot.origin is not None and snapshot.origin != ch.home_said:
+                # home is announced unasked once set (and when it moves), as ArduPilot's
+                # AP_AHRS::set_home sends HOME_POSITION and GPS_GLOBAL_ORIGIN: a ground station
+                # that asked before the first fix had its answer FAILED and asks no more
+                ch.home_said = snapshot.origin
+                out.append(self._out(self._build("HOME_POSITION", snapshot)))
+                out.append(self._out(self._build("GPS_GLOBAL_ORIGIN", snapshot)))
             for name in STREAMED:
                 st = ch.streams[name]
                 if st.interval_s == 0:
@@ -1120,9 +1132,15 @@ def _param_name(param_id) -> str:
 
 
 def _gps_raw_int(fix: GpsFix | None):
-    if fix is None:
+    """GPS_RAW_INT of the receiver's last report; ``None`` (no report, or the sensors stopped):
+    no fix, satellites unknown. A report without a position (fix type 0 or 1) keeps its fix
+    type and satellites, with common.xml's unknown values elsewhere."""
+    if fix is None or int(fix.fix_type) < 2:
+        kind = M.GPS_FIX_TYPE_NO_FIX if fix is None else int(fix.fix_type)
+        sats = 255 if fix is None else int(fix.satellites)
         return M.MAVLink_gps_raw_int_message(
-            0, M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, UINT16_UNKNOWN, UINT16_UNKNOWN, UINT16_UNKNOWN, UINT16_UNKNOWN, 255
+            0 if fix is None else units.to_wire("GPS_RAW_INT", "time_usec", fix.t_s), kind, 0, 0, 0,
+            UINT16_UNKNOWN, UINT16_UNKNOWN, UINT16_UNKNOWN, UINT16_UNKNOWN, sats
         )
     g = "GPS_RAW_INT"
     w = units.to_wire

@@ -233,9 +233,20 @@ _G = _to("HIL_GPS")
 def encode_hil_gps(mav: MAVLink, fix: GpsFix, time_usec: int):
     """HIL_GPS of a fix: degE7, alt mm MSL, eph/epv cm (65535 if NaN), vel = ground speed cm/s,
     vn/ve/vd cm/s, cog centidegrees in [0, 35999] (65535 when the ground speed rounds to
-    0 cm/s and the course is undefined), satellites, fix_type as given."""
+    0 cm/s and the course is undefined), satellites, fix_type as given.
+
+    A report without a position (fix_type 0 or 1: before the first fix, in a blackout; the
+    simulator's are NaN) goes out with common.xml's "unknown" values: lat, lon, alt and the
+    velocity components 0, vel, eph, epv and cog 65535, the fix type and satellites as given.
+    A 2D/3D fix with a non-finite position is refused (a fix must say where it is)."""
     del mav
     time_usec = _check_time_usec(time_usec)
+    if int(fix.fix_type) < 2:
+        u = units.UINT16_UNKNOWN
+        return dialect.MAVLink_hil_gps_message(
+            time_usec, int(fix.fix_type), 0, 0, 0, u, u, u, 0, 0, 0, u,
+            _G("satellites_visible", fix.satellites), 0, 0,
+        )
     v_n = _vec3(fix.v_n, "fix.v_n")
     vel_cms = _G("vel", fix.ground_speed)
     course = fix.course_rad if vel_cms > 0 else None
@@ -260,8 +271,16 @@ def encode_hil_gps(mav: MAVLink, fix: GpsFix, time_usec: int):
 
 def decode_hil_gps(msg) -> GpsFix:
     """GpsFix of a HIL_GPS.  HIL_GPS has no HDOP of its own (eph is the accuracy), so ``hdop``
-    comes back NaN; ``utc_s`` is not carried and stays 0."""
+    comes back NaN; ``utc_s`` is not carried and stays 0.  A report without a fix (fix_type 0
+    or 1) comes back with NaN position, velocity and accuracies."""
     f = units.FIELDS["HIL_GPS"]
+    if int(msg.fix_type) < 2:
+        # no position (the zeros are MAVLink's "unknown"): NaN, as the simulator's no-fix report
+        nan = math.nan
+        return GpsFix(
+            t_s=f["time_usec"].from_wire(msg.time_usec), fix_type=int(msg.fix_type), lat_deg=nan, lon_deg=nan,
+            alt_m=nan, v_n=np.full(3, nan), eph_m=nan, epv_m=nan, satellites=int(msg.satellites_visible), hdop=nan,
+        )
     return GpsFix(
         t_s=f["time_usec"].from_wire(msg.time_usec),
         fix_type=int(msg.fix_type),

@@ -54,8 +54,8 @@ class Speed(click.ParamType):
             v = float(value)
         except (TypeError, ValueError):
             self.fail(f"expected 'max' or a positive number, got {value!r}", param, ctx)
-        if not v > 0:
-            self.fail(f"expected 'max' or a positive number, got {value!r}", param, ctx)
+        if not (v > 0 and math.isfinite(v)):  # inf is not 'max': it paced at the baud rate and queued
+            self.fail(f"expected 'max' or a positive finite number, got {value!r}", param, ctx)
         return v
 
 
@@ -234,6 +234,14 @@ def _load_scenario(name: str, duration: float | None, seed: int | None):
         click.echo(f"quadsitl: --duration {duration:g}: not one frame at the scenario's {sc.frame_rate_hz:g} Hz "
                    f"(at least {0.5 / sc.frame_rate_hz:g} s)", err=True)
         sys.exit(2)
+    from sitl.simulation import Simulation
+
+    try:  # what the simulator refuses (a history too short for its plan, say), before any work
+        Simulation(sc)
+    except ValueError as exc:
+        click.echo(f"quadsitl: bad scenario: {exc}" + (f" (--duration {duration:g})" if duration is not None else ""),
+                   err=True)
+        sys.exit(2)
     return sc
 
 
@@ -327,7 +335,7 @@ def nmea_config(rmc: bool, rmc_date, command: str) -> "object":
     return NmeaConfig(rmc_date=rmc_date.date() if rmc else None)
 
 
-@main.command()
+@main.command(short_help="The quadrotor physics; sensors out as HIL_SENSOR / HIL_GPS.")
 @click.option("--scenario", "scenario_name", default="thesis", show_default=True, help=SCENARIO_HELP)
 @click.option(
     "--estimator",
@@ -347,7 +355,8 @@ def nmea_config(rmc: bool, rmc_date, command: str) -> "object":
               help="Resend an unanswered frame after this many wall-clock seconds (at least 0.01: a "
                    "loopback answer takes about 0.5 ms, and faster resends only flood the link).")
 @click.option("--control-source", type=click.Choice(["truth", "estimate"]), default=None,
-              help="Fly the controller on the true state or on the estimator's answer.  [default: the scenario's, thesis: truth]")
+              help="Fly the controller on the true state or on the estimator's answer.  [default: the scenario's "
+                   "control_source, estimate in every preset; truth without an estimator or lock-step]")
 @click.option("--duration", type=DURATION, default=None, help="Override the scenario's duration, simulated seconds.")
 @click.option("--seed", type=SEED, default=None, help="Override the scenario's random seed.")
 @click.option("--tlog", "tlog_path", type=click.Path(dir_okay=False), default=None,
@@ -369,7 +378,7 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
     fix (1 Hz), HIL_STATE_QUATERNION (truth). In lock-step (default) frame k+1 is computed only
     after the estimator answers frame k with its ATTITUDE_QUATERNION.
     """
-    from quadsitl.nodes.sim_node import LockstepTimeout, SimNode
+    from quadsitl.nodes.sim_node import LockstepTimeout, SimNode, no_position_note
     from sitl.simulation import Simulation
 
     if nmea_spec is not None and not nmea_spec.strip():  # an empty $(...) in a script: not "no --nmea"
@@ -457,6 +466,7 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
         "wall_time_s": round(stats.wall_time_s, 3),
         "realtime_factor": round(stats.realtime_factor, 2),
         "resends": stats.resends,
+        "frames_without_position": stats.frames_without_position,
         "interrupted": interrupted,
     }
     if as_json:
@@ -467,6 +477,7 @@ def sim(scenario_name, estimator, speed, no_lockstep, wait_s, resend_s, control_
         click.echo(
             f"{sc.name}: {stats.frames} frames, {stats.sim_time_s:.2f} s simulated in {stats.wall_time_s:.2f} s "
             f"({stats.realtime_factor:.1f}x real time), {stats.resends} resends"
+            + (f"; {no_position_note(stats)}" if stats.frames_without_position else "")
             + (" (interrupted)" if interrupted else "")
         )
     if interrupted:

@@ -275,6 +275,8 @@ class CoreOutput:
 class EstimatorCore:
     def __init__(self, config: CoreConfig | None = None):
         self.config = config if config is not None else CoreConfig()
+        import ppigrf  # noqa: F401 - now, not inside the frame of the first fix (0.3-0.5 s: a lock-step resend)
+
         self.counters = {"gaps_reset": 0, "resets": 0, "gps_fixes": 0, "nonfinite_imu": 0, "field_reinit": 0,
                          "rest_too_short": 0}
         self.reset()
@@ -317,7 +319,9 @@ class EstimatorCore:
         self._rest_done = False
         self.counters["resets"] += 1
         self._omega_b = np.zeros(3)  # the primary's body rate, held over a broken gyro sample
-        self.last_fix: GpsFix | None = None
+        self.last_fix: GpsFix | None = None  # the last 3D fix fused
+        self.last_gps: GpsFix | None = None  # the receiver's last report, fix or not
+        self.last_gps_at_s: float | None = None  # the frame time it came with (s)
         self._others_pending = None
 
     def set_declination(self, declination_rad: float, source: str) -> None:
@@ -347,17 +351,22 @@ class EstimatorCore:
             return
         self.counters["gps_fixes"] += 1
         self.last_fix = fix
-        if self.field is None and self.config.declination_deg is None:
+        if self.field is None:
+            # the IGRF at the first fix: its intensity is what the compass calibration fits to in
+            # either mode (until session 16 a fixed declination went without it, and the in-flight
+            # calibration waited for the slower linear start: bias x10 yaw 3.1 -> 4.3 deg,
+            # Ferrarese, seed 1); its declination and dip only in automatic mode
             self.field = igrf_field(fix.lat_deg, fix.lon_deg, fix.alt_m, self.config.igrf_date)
-            self.declination_rad = self.field[2]
-            self.declination_source = "igrf"
-            if abs(self.field[1] - self.inclination_rad) > math.radians(1.0):
-                # far from the configured field (another hemisphere, say): rebuild the filters
-                # on the local dip; they re-align from the next sample (TRIAD)
-                self.inclination_rad = self.field[1]
-                self.filters = {n: ATTITUDE_FILTERS[n][1](self._attitude_params(n)) for n in self.config.attitude}
-                self.counters["field_reinit"] += 1
-                self._t_first_mag = None  # the new filters fuse the field from the next sample
+            if self.config.declination_deg is None:
+                self.declination_rad = self.field[2]
+                self.declination_source = "igrf"
+                if abs(self.field[1] - self.inclination_rad) > math.radians(1.0):
+                    # far from the configured field (another hemisphere, say): rebuild the filters
+                    # on the local dip; they re-align from the next sample (TRIAD)
+                    self.inclination_rad = self.field[1]
+                    self.filters = {n: ATTITUDE_FILTERS[n][1](self._attitude_params(n)) for n in self.config.attitude}
+                    self.counters["field_reinit"] += 1
+                    self._t_first_mag = None  # the new filters fuse the field from the next sample
             cal = self.mag_calibrator
             if isinstance(cal, CrassidisMagCalibrator) and abs(cal.field_norm / self.field[0] - 1.0) > 0.005:
                 # the EKF scales everything by |H|: carry its estimate over to the IGRF norm
@@ -570,6 +579,7 @@ class EstimatorCore:
         self.frames += 1
         self._accel_ref_fresh = False
         if gps is not None:
+            self.last_gps, self.last_gps_at_s = gps, t
             self._on_gps(gps)
         # the GPS acceleration in the filters' (magnetic) frame
         ref = None

@@ -75,7 +75,8 @@ class TruthState:
 
     ``p_n`` NED metres from the scenario origin, ``v_n`` m/s, ``a_n`` kinematic acceleration
     m/s^2 (NED, gravity not included), ``q_nb`` unit quaternion, ``omega_b`` rad/s FRD,
-    ``lat_deg``/``lon_deg``/``alt_m`` the geodetic position (alt above MSL)."""
+    ``lat_deg``/``lon_deg``/``alt_m`` the geodetic position (alt above MSL), ``wind_n`` the
+    air's velocity there (NED m/s; the airspeed is ``|v_n - wind_n|``)."""
 
     t_s: float
     p_n: np.ndarray
@@ -86,6 +87,7 @@ class TruthState:
     lat_deg: float = 0.0
     lon_deg: float = 0.0
     alt_m: float = 0.0
+    wind_n: tuple = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)

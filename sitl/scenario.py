@@ -80,7 +80,7 @@ class Scenario:
     plan_kind: str
     plan_args: Mapping[str, Any] = field(default_factory=dict)
     description: str = ""
-    control_source: str = "truth"
+    control_source: str = "estimate"
 
     @property
     def n_frames(self) -> int:
@@ -267,7 +267,7 @@ def _build(data: dict, src: str) -> Scenario:
         raise ValueError(f"[scenario] duration_s = {duration:g} s at frame_rate_hz = {rate:g} is not one frame "
                          f"(at least {0.5 / rate:g} s)")
     seed = int(_number("[scenario] seed", scen.get("seed", 1), 0, 2**63 - 1, integer=True))
-    control_source = scen.get("control_source", "truth")
+    control_source = scen.get("control_source", "estimate")
     if control_source not in ("truth", "estimate"):
         raise ValueError(f"[scenario] control_source: expected 'truth' or 'estimate', got {control_source!r}")
 

@@ -51,7 +51,7 @@ class SensorSet:
         parts = {}
         for name in names:
             current = getattr(base, name)
-            parts[name] = type(current).from_mapping(d[name], f"{where}.{name}", current) if name in d else current
+            parts[name] = type(current).from_mapping(d[name], f"{where[:-1]}.{name}]" if where.endswith("]") else f"{where}.{name}", current) if name in d else current
         return cls(**parts)
 
 

@@ -77,6 +77,7 @@ class Simulation:
             lat_deg=float(lat),
             lon_deg=float(lon),
             alt_m=float(alt),
+            wind_n=tuple(float(w) for w in self._wind_n),  # the air of the step that led here
         )
 
     def sense(self) -> SensorFrame:

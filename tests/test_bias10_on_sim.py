@@ -117,11 +117,11 @@ def test_heading_is_realigned_when_the_calibration_starts(rec):
     assert np.mean(with_it) < 0.5 * np.mean(without)
 
 
-def _calibration_start(rec, **cfg):
+def _calibration_start(rec, gps=True, **cfg):
     core = EstimatorCore(CoreConfig(attitude=("dcm",), **cfg))
     mags = []
     for f in rec.frames:
-        core.process(f.imu, f.mag, f.baro, f.gps)
+        core.process(f.imu, f.mag, f.baro, f.gps if gps else None)
         if f.mag is not None:
             mags.append(f.mag.mag_b)
         if core.mag_calibrator is not None:
@@ -134,8 +134,9 @@ def test_the_known_norm_fit_starts_the_calibration_earlier(rec):
     known-norm fit (docs/position_and_calibration.md, "Crassidis start-up"): at that moment the
     linear step's own criterion on the same readings is still above the 0.5 uT threshold, and
     the start's hard iron is within 4 of the fit's own 1-sigma of the truth on every axis.
-    Without a known norm (a fixed declination: no IGRF) the core falls back to the linear
-    step, which starts later in the same 60 s flight."""
+    Without a known norm (no fix, so no IGRF; until session 16 a fixed declination also went
+    without it) the core falls back to the linear step, which starts later in the same 60 s
+    flight; with a fixed declination it takes the known-norm start like the automatic one."""
     import math
 
     from estimators.calibration import hard_iron_least_squares
@@ -148,9 +149,11 @@ def test_the_known_norm_fit_starts_the_calibration_earlier(rec):
     sig = core.mag_start_sigma_t
     assert np.all(sig < MAG_START_SIGMA_T)
     assert np.all(np.abs(core.mag_calibrator.bias_b - HARD_IRON_T) < 4 * sig), (core.mag_calibrator.bias_b, sig)
-    core_l, t_linear, _ = _calibration_start(rec, declination_deg=2.5)
+    core_l, t_linear, _ = _calibration_start(rec, gps=False)
     assert core_l.counters.get("mag_start_linear") == 1 and "mag_start_known_norm" not in core_l.counters
     assert t_linear is not None and t_linear > t_known
+    core_f, t_fixed, _ = _calibration_start(rec, declination_deg=2.5)
+    assert core_f.counters.get("mag_start_known_norm") == 1 and t_fixed == t_known
 
 
 def test_the_realignment_releases_ferrareses_vertical_bias_only(rec):

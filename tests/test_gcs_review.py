@@ -299,8 +299,10 @@ def test_a_gcs_given_twice_is_one_link(tmp_path):
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         from protocol.mavlink import Decoder
 
-        dec, seqs, t_end = Decoder(), [], time.monotonic() + 2.0
-        while time.monotonic() < t_end:
+        # everything it sends until it idles out (2.5 s after its start-up, which on a loaded
+        # machine can itself take seconds: a fixed 2 s window once heard nothing)
+        dec, seqs, t_end = Decoder(), [], time.monotonic() + 60.0
+        while time.monotonic() < t_end and r.poll() is None:
             try:
                 data = rx.recv(65536)
             except socket.timeout:

@@ -447,11 +447,14 @@ def test_the_estimators_tlog_keeps_the_nmea_bytes_it_read(tmp_path, speed):
     assert rep["answers"]["frames_differing"] == 0, rep["notes"]
     note = next(n for n in rep["notes"] if n.startswith("GPS from the NMEA line the tlog recorded"))
     assert "the estimator read on each frame" in note and "approximation" not in note
-    # as many fixes as the live input paired (its summary's count; a 4 s flight has 3 or 4)
+    # as many fixes as the live input paired (its summary's count). A 4 s flight writes 4
+    # seconds (t = 0, 1, 2, 3); in lock-step each is read on the frame it precedes, paced the
+    # line delivers them when the wall clock lets it, so a loaded machine can end the flight
+    # with the last one or two still on the wire (2 seen beside four other jobs)
     import re
 
     live = int(re.search(r"(\d+) NMEA fixes", out).group(1))
-    assert live in (3, 4) and f"({live} GGA + VTG seconds" in note, (out, note)
+    assert (live in (3, 4) if speed is None else 1 <= live <= 4) and f"({live} GGA + VTG seconds" in note, (out, note)
     # the simulator's tlog keeps what it wrote, the estimator's what it read: two components
     from protocol.logsource import open_log
 

@@ -257,7 +257,16 @@ def test_a_real_receivers_capture_flies_through_the_estimators_serial_path(tmp_p
             stop_process(est)
     out, err = est.communicate()
     assert est.returncode == 0, err
-    assert f", {len(want)} NMEA fixes, NMEA errors none, sentences not used " in out, out
+    import re
+
+    # every fix the line delivered is paired: all 23 when the replay's summary names no loss; on
+    # a loaded machine the estimator can fall behind the pty's 4 kB (0.7 s of these cycles), the
+    # pty then discards what nobody read and the summary says so (19 of 23 seen beside four
+    # other jobs): fewer, never more, and never silently
+    lost = "B delivered" in nmea.stderr.read()
+    got = re.search(r", (\d+) NMEA fixes, NMEA errors none, sentences not used ", out)
+    assert got is not None, out
+    assert (0 < int(got.group(1)) < len(want)) if lost else int(got.group(1)) == len(want), out
     assert "GPGSV" in out and "GNRMC" in out
     assert "GPS serial line lost" in err and "Traceback" not in err
 

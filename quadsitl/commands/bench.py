@@ -9,7 +9,7 @@ import click
 from quadsitl.cli import json_text
 
 
-@click.command("bench")
+@click.command("bench", short_help="Cost per filter update, beside the thesis's figures.")
 @click.option("--repeats", type=click.IntRange(min=1), default=7, show_default=True,
               help="Repeats of every measurement (median and min/max are over these).")
 @click.option("--samples", type=click.IntRange(min=2, max=250_000), default=2500, show_default=True,

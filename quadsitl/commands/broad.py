@@ -13,10 +13,12 @@ import numpy as np
 from quadsitl.cli import check_output_dir, json_text
 
 
-@click.command("broad")
+@click.command("broad", short_help="The four filters on the BROAD trials, BROAD's metric.")
 @click.argument("directory", required=False, type=click.Path(file_okay=False))
 @click.option("--samples", type=click.IntRange(min=100), default=None,
-              help="Use only the first N samples of each trial (quick look; the published figures are whole trials).")
+              help="Use only the first N samples of each trial (a quick look; default whole trials, as the published "
+                   "figures). The trials are sampled at 285.714 Hz and BROAD scores only their motion phases: the "
+                   "earliest scored sample is 8143, 9000 samples score 1 of the 12 trials, 12000 score 8.")
 @click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True, help="Worker processes.")
 @click.option("--params", "params_files", multiple=True, type=click.Path(exists=True, dir_okay=False),
               help="A filter's parameters from a `quadsitl tune` or scripts/tune_broad.py result file "

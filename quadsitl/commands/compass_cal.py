@@ -25,7 +25,7 @@ with determinant 1 (ArduPilot's COMPASS_DIA/ODI; the dance cannot tell the soft 
 scale from the field's strength)."""
 
 
-@click.command(name="compass-cal", help=HELP)
+@click.command(name="compass-cal", help=HELP, short_help="A ground compass calibration (hard/soft iron) to fly with.")
 @click.option("--scenario", "scenario_name", default="thesis", show_default=True,
               help="Scenario preset name or TOML file (docs/scenarios.md).")
 @click.option("--seed", type=SEED, default=None,

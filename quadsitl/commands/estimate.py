@@ -244,7 +244,7 @@ def check_gps_serial(path) -> None:
         sys.exit(2)
 
 
-@click.command("estimate")
+@click.command("estimate", short_help="The estimator node: filters on the sensor link, a GCS face.")
 @click.option("--listen", default="udp:127.0.0.1:14560", show_default=True,
               help="Sensor link to listen on (udp:HOST:PORT = bind there; answers go to the sender).")
 @core_options
@@ -383,6 +383,10 @@ def command(listen, attitude, position, declination, gps_accel, params_files, tu
     # again to collect the other filters' estimates: one of each is a clean run
     msg = (f"quadsitl estimate: {stats.frames} frames, {stats.resets} flight start(s) (reset bit), "
            f"{stats.duplicates} frame(s) sent again and answered from the cache")
+    if stats.stale:
+        msg += f", {stats.stale} late copies of older frames dropped"
+    if stats.undecodable:
+        msg += f", {stats.undecodable} HIL_SENSOR without an IMU sample dropped"
     if gps_in is not None:
         msg += f", {gps_in.fixes} NMEA fixes, NMEA errors {dict(gps_in.errors) or 'none'}"
         if gps_in.late:

@@ -209,12 +209,13 @@ def format_table(m: dict, title: str) -> str:
     return "\n".join(lines)
 
 
-@click.command("fly")
+@click.command("fly", short_help="The main job: sim + estimator in lock-step, scored.")
 @click.option("--scenario", "scenario_name", default="thesis", show_default=True, help=SCENARIO_HELP)
 @core_options
-@click.option("--control-source", type=click.Choice(["estimate", "truth"]), default="estimate", show_default=True,
+@click.option("--control-source", type=click.Choice(["estimate", "truth"]), default=None,
               help="Fly the controller on the primary filter's estimate (as a real vehicle) or on the truth "
-                   "(the thesis's open-loop filter comparison).")
+                   "(the thesis's open-loop filter comparison).  [default: the scenario's control_source, "
+                   "estimate in every preset]")
 @click.option("--speed", type=Speed(), default="max", show_default=True,
               help="'max' = lock-step as fast as both processes allow; 1 = real time (to watch in a ground station).")
 @click.option("--duration", type=DURATION, default=None,
@@ -247,9 +248,11 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
     the position RMSE of the position filter, the flight's tracking error (true position vs
     set-point, from the end of take-off), simulated and wall time and the real-time factor.
     """
-    from quadsitl.nodes.sim_node import LockstepTimeout
+    from quadsitl.nodes.sim_node import LockstepTimeout, no_position_note
 
     sc = _load_scenario(scenario_name, duration, seed)
+    if control_source is None:
+        control_source = sc.control_source
     check_output_file(tlog_path, "--tlog", "fly")
     for link in open_gcs_links(gcs, "fly"):  # refused here, before the estimator starts
         link.close()
@@ -285,6 +288,9 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
             m = flight_metrics(sim, node.answers, order, stats.wall_time_s)
             m["primary"] = order[0]
             m["resends"] = stats.resends
+            if stats.frames_without_position:
+                m["frames_without_position"] = stats.frames_without_position
+                m["note"] = ((m.get("note", "") + "; ") if m.get("note") else "") + no_position_note(stats)
             results.append(m)
             if progress is not None:
                 click.echo("", err=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import time
@@ -53,12 +54,12 @@ def _speed(ctx, param, value):
         v = float(value)
     except ValueError:
         raise click.BadParameter(f"expected 'max' or a positive number, got {value!r}")
-    if not v > 0:
-        raise click.BadParameter(f"expected 'max' or a positive number, got {value!r}")
+    if not (v > 0 and math.isfinite(v)):  # inf is not 'max': it paced at the baud rate and queued
+        raise click.BadParameter(f"expected 'max' or a positive finite number, got {value!r}")
     return v
 
 
-@click.command(name="nmea", help=HELP)
+@click.command(name="nmea", help=HELP, short_help="The GPS as a Lassen SQ sends it: NMEA on a pty or port.")
 @click.option("--port", "port", required=True,
               help="'pty' (create a pseudo-terminal and print its slave path) or a serial device path.")
 @click.option("--baud", type=BAUD, default=4800, show_default=True,

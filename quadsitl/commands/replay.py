@@ -31,7 +31,7 @@ def _fmt(x: float) -> str:
     return "     nan" if not math.isfinite(x) else f"{x:8.3f}"
 
 
-@click.command("replay")
+@click.command("replay", short_help="A tlog, DataFlash .bin or ULog back through the filters.")
 @click.argument("file", type=click.Path(dir_okay=True))
 @click.option("--attitude", default="dcm,madgwick,suh,ferrarese", show_default=True,
               help="Attitude filters to run, comma separated; the first is primary.")

@@ -110,8 +110,11 @@ def fly_one(task: tuple) -> dict:
         cal = calibrate_scenario(sc)
     # the thesis's experiment: the filters face the residual biases themselves (table 3.3 is about
     # exactly that); the pre-flight calibrations make the "as flown" tables beside it
-    Core = CoreConfig
-    Cal = partial(CoreConfig, mag_offsets_t=None if cal is None else cal.offsets_b, rest_calibration_s=gyro_cal_s)
+    # the thesis's filters reference the simulated field itself (section 3.1.5): so here the
+    # world's declination, not the IGRF's (2.66 deg at Forli in 2014 against the scenario's 2.5:
+    # until session 16 a 0.16 deg heading offset in every yaw figure that the thesis did not have)
+    Core = partial(CoreConfig, declination_deg=sc.sensors.mag.declination_deg)
+    Cal = partial(Core, mag_offsets_t=None if cal is None else cal.offsets_b, rest_calibration_s=gyro_cal_s)
     calibrated = cal is not None or gyro_cal_s > 0.0
     rec = ev.record_flight(sc)
     base = ev.replay(rec, Core(attitude=FILTERS, position="kalman", gps_accel=False,
@@ -147,6 +150,7 @@ def fly_one(task: tuple) -> dict:
     if want_plot:
         step = max(1, int(round(sc.frame_rate_hz / PLOT_RATE_HZ)))
         d = _decimate(base, step)
+        d["rmse_deg"] = out["attitude"]  # the tables' figures, at the full rate (the legends')
         d["p_ardupilot"] = ap.p_est[::step]
         d["v_ardupilot"] = ap.v_est[::step]
         out["plot"] = d
@@ -202,8 +206,8 @@ def _targets(summary: dict) -> list:
         pos = summary["position_rmse_m"][sc]
         ratio = {a: pos["kalman"][a] / pos["gps"][a] for a in PAXES}
         bad = [a for a in PAXES if ratio[a] > KALMAN_VS_GPS]
-        lines.append((not bad, f"{sc:14s} kalman position <= {KALMAN_VS_GPS} x GPS alone per axis (the issue's "
-                      "criterion): "
+        lines.append((not bad, f"{sc:14s} kalman position <= {KALMAN_VS_GPS} x GPS alone per axis (the project's "
+                      "target; the thesis had 0.79 / 0.81 / 0.62): "
                       + ("MET" if not bad else "MISSED") + " ("
                       + ", ".join(f"{a} {pos['kalman'][a]:.2f}/{pos['gps'][a]:.2f} = {ratio[a]:.2f}" for a in PAXES)
                       + ")"))
@@ -428,7 +432,9 @@ def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
         ax = axs[j]
         for f in FILTERS:
             e = d["euler_err_deg"][f][:, j]
-            rms = float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else float("nan")
+            # the table's RMSE (every sample); the plotted errors are thinned to PLOT_RATE_HZ
+            # and gave a legend off the table in the second decimal (2.32 against 2.350)
+            rms = d["rmse_deg"][f][a] if "rmse_deg" in d else float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else float("nan")
             ax.plot(t, wrap_breaks(e), "-", lw=0.7, color=filter_color(f),
                     label=f"{f}: RMSE {rms:.2f} (thesis {THESIS_ATT[sc][f][a]:.2f})")
         ax.axvline(d["mission_start_s"], color="0.6", lw=0.6)
@@ -469,7 +475,7 @@ def _params_doc(tuning: str, params_files, base: dict) -> dict:
 # ------------------------------------------------------------------------------------ command
 
 
-@click.command("report")
+@click.command("report", short_help="The thesis's tables 3.1-3.4 over N seeds, with figures.")
 @click.option("--seeds", type=click.IntRange(1, 1000), default=10, show_default=True,
               help="Flights per scenario (seeds 1..N).")
 @click.option("--duration", type=Finite(min=15.0, max=1e5), default=None,

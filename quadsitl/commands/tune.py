@@ -22,6 +22,7 @@ COSTS_HELP = (
 
 @click.command(
     "tune",
+    short_help="Monte Carlo search of a filter's noise / gains.",
     help=(
         "Tune a filter's process noise / gains by Monte Carlo search over cached flights "
         "(thesis, thesis-bias10 alternately, seeds from --seed). 'staged' is the thesis's "
@@ -55,7 +56,7 @@ COSTS_HELP = (
                    "each of the two on its own budget of --trials over the same flights, the better one "
                    "kept; the progress then counts --trials x 2.")
 @click.option("--duration", type=Finite(min=15.0, max=1e6), default=None,
-              help="Flight length, s, finite, 15 to 1e6  [default: the scenario's, 250 s].")
+              help="Flight length, s, finite, 15 to 1e6 (default: the scenario's, 250 s).")
 @click.option("--flights", type=click.IntRange(1, 100), default=2, show_default=True,
               help="Flights each trial is averaged over.")
 @click.option("--stop-after", type=click.IntRange(min=0), default=None, hidden=True,

@@ -11,7 +11,9 @@ with frame k's ``time_boot_ms``, ride in the answer to frame k+1 (docs/lockstep.
 "Pipelined answers").  A repeated frame (the sim resent it after a loss, or to collect the last
 frame's estimates) is answered from the cache, with that frame's own other-filter estimates
 appended once they exist, so losses never change an estimate; a frame with the reset bit, or
-whose time runs backwards, re-initialises the core.
+whose time runs backwards by more than LATE_FRAME_S, re-initialises the core; a frame up to
+LATE_FRAME_S older than the last (a late copy on a link that reorders) is counted and dropped.
+Before the first fix (no local origin) the answer carries no position messages.
 """
 
 from __future__ import annotations
@@ -25,6 +27,10 @@ from quadsitl.frames import ned_to_geodetic, quat_to_euler
 from quadsitl.estimation import ATTITUDE_FILTERS, POSITION_FILTERS, PRIMARY_COMPONENT, EstimatorCore
 
 SYSTEM_ID = 1
+LATE_FRAME_S = 1.0
+"""A frame at most this much older than the last one processed is a late copy (reordered on the
+link) and is dropped; further back without the reset bit, time ran backwards: a new run, which
+re-initialises the core."""
 _FRAME_MSGIDS = frozenset((dialect.MAVLINK_MSG_ID_HIL_SENSOR, dialect.MAVLINK_MSG_ID_HIL_GPS,
                            dialect.MAVLINK_MSG_ID_NAMED_VALUE_INT))  # the NMEA second's marker
 
@@ -90,10 +96,12 @@ class EstimateNode:
         pk = [
             encode(mp, hil.encode_attitude_quaternion(mp, ms, out.q_nb, out.omega_b)),
             encode(mp, hil.encode_attitude(mp, ms, out.q_nb, out.omega_b)),
-            encode(mp, hil.encode_local_position_ned(mp, ms, out.p_n, out.v_n)),
         ]
         origin = self.core.position.origin
         if origin is not None:
+            # no position before the local origin (the first 3D fix), as ArduPilot sends none
+            # without one (until session 16 zeros went out, and the simulator flew on them)
+            pk.append(encode(mp, hil.encode_local_position_ned(mp, ms, out.p_n, out.v_n)))
             # the absolute position, so a consumer can compare in its own frame (the local
             # origin is the first GPS fix, itself off by that fix's error)
             lat, lon, alt = ned_to_geodetic(out.p_n, (origin.lat_deg, origin.lon_deg, origin.alt_m))
@@ -101,8 +109,9 @@ class EstimateNode:
             pk.append(encode(mp, hil.encode_global_position_int(mp, ms, float(lat), float(lon), float(alt),
                                                                 -float(out.p_n[2]), out.v_n, heading)))
         pk.extend(self.filter_packets(out, time_usec, (out.primary,)))
-        mv = self.mav_position
-        pk.append(encode(mv, hil.encode_local_position_ned(mv, ms, out.p_n, out.v_n)))
+        if origin is not None:
+            mv = self.mav_position
+            pk.append(encode(mv, hil.encode_local_position_ned(mv, ms, out.p_n, out.v_n)))
         return pk
 
     def filter_packets(self, out, time_usec: int, names) -> list[bytes]:
@@ -147,10 +156,21 @@ class EstimateNode:
         if sensor is None:
             return None
         t_us = int(sensor.time_usec)
-        imu, mag, baro, reset = hil.decode_hil_sensor(sensor)
+        try:
+            imu, mag, baro, reset = hil.decode_hil_sensor(sensor)
+        except hil.HilDecodeError:
+            # legal MAVLink this link cannot use as a frame (no IMU sample: a sender that puts
+            # its compass in a HIL_SENSOR of its own): counted and dropped, never fatal
+            self.stats.undecodable += 1
+            return None
         if t_us == self._last_usec and not reset:
             self.stats.duplicates += 1
             return self._last_answer
+        if not reset and self._last_usec is not None and self._last_usec - LATE_FRAME_S * 1e6 <= t_us < self._last_usec:
+            # a frame older than the last one, by less than LATE_FRAME_S: a late copy (a link
+            # that reorders datagrams), not a new flight; its answer went out already
+            self.stats.stale += 1
+            return None
         self.finish_frame()  # normally done already, right after the previous answer was sent
         if reset or (self._last_usec is not None and t_us < self._last_usec):
             self.stats.resets += 1

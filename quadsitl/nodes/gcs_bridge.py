@@ -68,6 +68,9 @@ def retuned(old, params):
 _MADGWICK_GAIN = ("MADG_GYRO_ERR", "MADG_BETA")  # one of the two is listed (docs/gcs.md)
 
 T_PER_MGAUSS = 1e-7
+GPS_REPORT_TIMEOUT_S = 4.0
+"""A receiver silent this long is reported as no GPS data (ArduPilot's AP_GPS GPS_TIMEOUT_MS is
+4000 ms), by the frames' clock."""
 COMPASS_OFS_MAX_MG = 999.0  # |offset| < 1e-4 T, what CoreConfig.mag_offsets_t accepts
 ANNOUNCE_STEP = {"COMPASS_DEC": math.radians(0.1), "COMPASS_OFS_X": 1.0, "COMPASS_OFS_Y": 1.0, "COMPASS_OFS_Z": 1.0}
 """The parameters the core changes by itself (the automatic declination at the first fix, the
@@ -240,10 +243,15 @@ class GcsBridge:
         origin = core.position.origin
         if origin is not None and not isinstance(origin, tuple):
             origin = (origin.lat_deg, origin.lon_deg, origin.alt_m)
+        # the receiver's last report (a blackout's no-fix too), none once GPS_REPORT_TIMEOUT_S
+        # passed without one (until session 16 the last 3D fix, shown through blackouts)
+        gps = core.last_gps
+        if gps is not None and not out.t_s - core.last_gps_at_s <= GPS_REPORT_TIMEOUT_S:
+            gps = None
         return VehicleSnapshot(
             time_boot_ms=time_boot_ms_of_frame(int(round(out.t_s * 1e6))),
             q_nb=out.q_nb, omega_b=out.omega_b, p_n=out.p_n, v_n=out.v_n,
-            origin=origin, gps=core.last_fix,
+            origin=origin, gps=gps,
             armed=fresh, ahrs_healthy=fresh, sensors_healthy=fresh,
         )
 

@@ -46,6 +46,7 @@ class SimRunStats:
     wall_time_s: float = 0.0
     sim_time_s: float = 0.0
     estimator_resets: int = 0
+    frames_without_position: int = 0  # control on the estimate: its answer had no position
     last_frame_uncollected: bool = False  # the estimator went away before the final repeat
 
     @property
@@ -97,6 +98,12 @@ class AnswerLog:
                 )
             elif name == "GLOBAL_POSITION_INT":
                 self.global_position.setdefault(cid, {})[k] = (m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3)
+
+
+def no_position_note(stats: SimRunStats) -> str:
+    """What a flight on the estimate did while the estimator had no position."""
+    return (f"{stats.frames_without_position} frame(s) answered without a position (no GPS fix yet, or a restarted "
+            "estimator): the position loop held on the truth there, the attitude loop on the estimate")
 
 
 def frame_time_usec(t_s: float) -> int:
@@ -165,7 +172,10 @@ class SimNode:
         ]
         if frame.gps is not None:
             packets.append(encode(self.mav, hil.encode_hil_gps(self.mav, frame.gps, t_us)))
-        packets.append(encode(self.mav, hil.encode_hil_state_quaternion(self.mav, frame.truth, t_us)))
+        tr = frame.truth
+        # the airspeed through the air that moves (until session 16 the ground speed, windy or not)
+        tas = None if not any(tr.wind_n) else float(np.linalg.norm(np.asarray(tr.v_n, dtype=float) - tr.wind_n))
+        packets.append(encode(self.mav, hil.encode_hil_state_quaternion(self.mav, tr, t_us, true_airspeed_mps=tas)))
         if nmea_bytes:
             packets.append(encode(self.mav, hil.encode_nmea_second(self.mav, nmea_bytes, t_us)))
         if frame.index == 0:
@@ -310,6 +320,14 @@ class SimNode:
                         last = (datagram, t_us, frame.index, rest)
                         if self.control_source == "estimate":
                             nav = self._estimate_of(answer, frame.imu.t_s, sim.origin)
+                            if nav is not None and not np.isfinite(nav.p_n).all():
+                                # the estimator has no position yet (no fix, or restarted): the
+                                # position loop holds on the truth, the attitude loop flies on
+                                # the estimate; counted (a vehicle would not take off so)
+                                x = sim.state.x
+                                nav = Estimate(t_s=nav.t_s, q_nb=nav.q_nb, omega_b=nav.omega_b,
+                                               p_n=np.array(x[0:3], dtype=float), v_n=np.array(x[3:6], dtype=float))
+                                self.stats.frames_without_position += 1
                 elif self.tlog is not None:
                     _, packets = self._encode_frame(frame, nmea_bytes)
                     self._record(t_us, packets + serial)
