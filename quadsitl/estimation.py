@@ -14,7 +14,8 @@ attitude filters are rebuilt on it (they re-align from the next sample).
 
 Calibration (docs/position_and_calibration.md, "In the core"): ``mag_calibration`` puts a
 magnetometer calibrator in front of every filter ('crassidis': Crassidis-Lai-Harman EKF on the
-field norm, IGRF intensity once known, ``mag_field_norm_t`` before; 'premerlani': ArduPilot's
+field norm, the IGRF intensity once the first fix is in (in either declination mode),
+``mag_field_norm_t`` before; 'premerlani': ArduPilot's
 offset learning; 'none': the raw reading).  ``mag_offsets_t``, a pre-flight hard-iron fit
 (quadsitl.compass_cal, docs/compass_cal.md), starts that calibrator from the first reading
 instead (the EKF at the fit with ``mag_offsets_sigma_t``; 'none' subtracts it).

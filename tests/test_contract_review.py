@@ -297,3 +297,24 @@ def test_the_truths_airspeed_is_through_the_air():
     air = np.linalg.norm(np.asarray(frame.truth.v_n) - frame.truth.wind_n)
     assert np.linalg.norm(frame.truth.wind_n) > 1.0
     assert msg.true_airspeed == round(air * 100) and abs(msg.true_airspeed - np.linalg.norm(frame.truth.v_n) * 100) > 50
+
+
+def test_the_report_gives_the_filters_the_simulated_worlds_declination(monkeypatch):
+    # the thesis's filters reference their simulation's field; the report left the declination
+    # automatic, and the IGRF's 2.66 deg (Forli, 2014) turned every filter 0.16 deg off the
+    # simulated world's 2.5 deg
+    import quadsitl.estimation as est
+    from quadsitl.commands.report import fly_one
+
+    seen = []
+    real = est.CoreConfig
+
+    def recording(*a, **k):
+        cfg = real(*a, **k)
+        seen.append(cfg.declination_deg)
+        return cfg
+
+    monkeypatch.setattr(est, "CoreConfig", recording)
+    fly_one(("thesis", 1, 14.0, False))
+    world = load_scenario("thesis").sensors.mag.declination_deg
+    assert world == 2.5 and len(seen) >= 5 and set(seen) == {world}, seen
