@@ -980,6 +980,8 @@ class VehicleFace:
         if name == "ATTITUDE":
             return encode_attitude(self.mav, s.time_boot_ms, s.q_nb, s.omega_b)
         if name == "LOCAL_POSITION_NED":
+            if s.origin is None:  # no local frame before the first fix (ArduPilot sends none either)
+                return None
             return encode_local_position_ned(self.mav, s.time_boot_ms, s.p_n, s.v_n)
         if name == "SYS_STATUS":
             return self._sys_status(s)
@@ -1056,7 +1058,9 @@ class VehicleFace:
                 sev = M.MAV_SEVERITY_INFO if healthy else M.MAV_SEVERITY_WARNING
                 out.append(self._out(M.MAVLink_statustext_message(sev, text.encode("ascii"))))
             ch.sensors_healthy = healthy
-            if snapshot.origin is not None and snapshot.origin != ch.home_said:
+            if snapshot.origin is None:
+                ch.home_said = None  # a reset: the next origin is announced, even the same one
+            elif snapshot.origin != ch.home_said:
                 # home is announced unasked once set (and when it moves), as ArduPilot's
                 # AP_AHRS::set_home sends HOME_POSITION and GPS_GLOBAL_ORIGIN: a ground station
                 # that asked before the first fix had its answer FAILED and asks no more
@@ -1132,18 +1136,25 @@ def _param_name(param_id) -> str:
 
 
 def _gps_raw_int(fix: GpsFix | None):
-    """GPS_RAW_INT of the receiver's last report; ``None`` (no report, or the sensors stopped):
-    no fix, satellites unknown. A report without a position (fix type 0 or 1) keeps its fix
-    type and satellites, with common.xml's unknown values elsewhere."""
+    """GPS_RAW_INT of the receiver's last report. ``None`` (no report, none for the timeout, or
+    the sensors stopped): NO_GPS with 0 satellites, what ArduPilot's AP_GPS sends once its
+    GPS_TIMEOUT_MS clears the receiver's state. A report without a position (fix type 0 or 1)
+    keeps its fix type and satellites; any field a report lacks (NaN: a 2D fix's altitude, a
+    VTG without a course) goes out as common.xml's unknown value (0 for lat/lon/alt, 65535
+    for vel/cog), never as a crash that costs the tick its other messages."""
     if fix is None or int(fix.fix_type) < 2:
-        kind = M.GPS_FIX_TYPE_NO_FIX if fix is None else int(fix.fix_type)
-        sats = 255 if fix is None else int(fix.satellites)
+        kind = M.GPS_FIX_TYPE_NO_GPS if fix is None else int(fix.fix_type)
+        sats = 0 if fix is None else int(fix.satellites)
         return M.MAVLink_gps_raw_int_message(
             0 if fix is None else units.to_wire("GPS_RAW_INT", "time_usec", fix.t_s), kind, 0, 0, 0,
             UINT16_UNKNOWN, UINT16_UNKNOWN, UINT16_UNKNOWN, UINT16_UNKNOWN, sats
         )
     g = "GPS_RAW_INT"
     w = units.to_wire
+
+    def known(v) -> bool:
+        return math.isfinite(v)
+
     vel = fix.ground_speed
     # eph/epv here are HDOP/VDOP x 100 (common.xml), not the accuracy in cm HIL_GPS carries;
     # the accuracies go in the MAVLink 2 extensions h_acc / v_acc (mm). HIL_GPS gives no HDOP:
@@ -1158,13 +1169,13 @@ def _gps_raw_int(fix: GpsFix | None):
     return M.MAVLink_gps_raw_int_message(
         w(g, "time_usec", fix.t_s),
         int(fix.fix_type),
-        w(g, "lat", fix.lat_deg),
-        w(g, "lon", fix.lon_deg),
-        w(g, "alt", fix.alt_m),
+        w(g, "lat", fix.lat_deg) if known(fix.lat_deg) else 0,
+        w(g, "lon", fix.lon_deg) if known(fix.lon_deg) else 0,
+        w(g, "alt", fix.alt_m) if known(fix.alt_m) else 0,
         hdop,
         UINT16_UNKNOWN,
-        w(g, "vel", vel),
-        w(g, "cog", fix.course_rad if vel > 0 else None),
+        w(g, "vel", vel) if known(vel) else UINT16_UNKNOWN,
+        w(g, "cog", fix.course_rad if known(vel) and vel > 0 else None),
         int(fix.satellites),
         0,
         h_acc,

@@ -168,7 +168,10 @@ def replay(rec: Recording, core_config: CoreConfig | None = None, on_frame=None)
 
 def run_flight(scenario, core_config: CoreConfig | None = None, control_source: str = "truth") -> FlightResult:
     """One in-process flight. ``control_source`` 'truth' (the thesis) or 'estimate' (the
-    controller flies on the core's primary attitude, body rate, position and velocity)."""
+    controller flies on the core's primary attitude, body rate, position and velocity; on the
+    true position and velocity while the core has no origin, before its first fix, as
+    ``SimNode`` does; the position is the core's local one, whose origin is the first fix,
+    where the live node's answer is absolute, in the simulator's frame)."""
     if control_source not in ("truth", "estimate"):
         raise ValueError(f"control_source: expected 'truth' or 'estimate', got {control_source!r}")
     if control_source == "truth":
@@ -182,7 +185,12 @@ def run_flight(scenario, core_config: CoreConfig | None = None, control_source: 
     while not sim.done:
         frame = sim.sense()
         out = col.step(i, frame)
-        nav = Estimate(t_s=out.t_s, q_nb=out.q_nb, omega_b=out.omega_b, p_n=out.p_n, v_n=out.v_n)
+        if core.position.origin is None:  # no position yet: it flew on zeros until session 16
+            x = sim.state.x
+            p_n, v_n = np.array(x[0:3], dtype=float), np.array(x[3:6], dtype=float)
+        else:
+            p_n, v_n = out.p_n, out.v_n
+        nav = Estimate(t_s=out.t_s, q_nb=out.q_nb, omega_b=out.omega_b, p_n=p_n, v_n=v_n)
         sim.advance(nav)
         i += 1
     return _finish(col, scenario, sim.arrays(), float(sim.plan.mission_start_s))

@@ -231,10 +231,15 @@ def _core_config():
     """The core the cache is recorded with.  The cache replays a filter over its recorded inputs,
     so core-level edits of a filter's state cannot be replayed: the heading re-alignment at the
     start of the in-flight magnetometer calibration (``mag_heading_realign``) is off here, and
-    tuning evaluates the filters without it (docs/tune.md)."""
+    tuning evaluates the filters without it (docs/tune.md).  The declination is the simulated
+    world's, as in the report (docs/report.md, Definitions; the IGRF's until session 16)."""
     from quadsitl.estimation import CoreConfig
+    from sitl.scenario import load_scenario
 
-    return CoreConfig(attitude=("dcm",), position="kalman", mag_heading_realign=False)
+    decl = {load_scenario(n).sensors.mag.declination_deg for n in SCENARIOS}
+    if len(decl) != 1:
+        raise ValueError(f"the tuning scenarios {SCENARIOS} disagree on the declination: {sorted(decl)}")
+    return CoreConfig(attitude=("dcm",), position="kalman", mag_heading_realign=False, declination_deg=decl.pop())
 
 
 def cache_path(flight: dict) -> Path:

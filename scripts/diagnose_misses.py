@@ -20,6 +20,7 @@ About 15 min with 2 workers on a 2-core machine (850 s measured: 30 flights reco
 from __future__ import annotations
 
 import argparse
+from functools import partial
 import json
 import os
 import platform
@@ -37,13 +38,15 @@ def _core(kind: str, sc):
     from quadsitl.estimation import CoreConfig
 
     hard_iron = tuple(float(v) for v in sc.sensors.mag.hard_iron_b)
+    # the simulated world's declination, as the report gives it (the IGRF's until session 16)
+    Core = partial(CoreConfig, declination_deg=sc.sensors.mag.declination_deg)
     if kind == "thesis_setting":
-        return CoreConfig()
+        return Core()
     if kind == "true_hard_iron":
-        return CoreConfig(mag_offsets_t=hard_iron, mag_offsets_sigma_t=1e-9)
+        return Core(mag_offsets_t=hard_iron, mag_offsets_sigma_t=1e-9)
     if kind == "gyro_rest_cal":
-        return CoreConfig(rest_calibration_s=2.0)
-    return CoreConfig(mag_offsets_t=hard_iron, mag_offsets_sigma_t=1e-9, rest_calibration_s=2.0)
+        return Core(rest_calibration_s=2.0)
+    return Core(mag_offsets_t=hard_iron, mag_offsets_sigma_t=1e-9, rest_calibration_s=2.0)
 
 
 def _accel_tilt_error_deg(rec, m):

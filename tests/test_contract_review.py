@@ -129,15 +129,41 @@ def test_gps_raw_int_follows_the_receiver_through_a_blackout_and_a_silence():
     fix_types(150)
     assert fix_types(250) == {3}  # 4.4-5.4 s: after it
     # the receiver goes silent (no HIL_GPS at all): its last report stands for
-    # GPS_REPORT_TIMEOUT_S (ArduPilot's 4 s), then no fix, satellites unknown
+    # GPS_REPORT_TIMEOUT_S, then NO_GPS with 0 satellites, as ArduPilot's AP_GPS clears the
+    # receiver's state after its GPS_TIMEOUT_MS (4 s)
     kinds = fix_types(int(GPS_REPORT_TIMEOUT_S * 250) + 250, drop_gps=True)
-    assert kinds == {3, 1}
+    assert kinds == {3, M.GPS_FIX_TYPE_NO_GPS}
     msgs = [m for m in gcs.decode(link.sent) if m.get_type() == "GPS_RAW_INT"]
-    assert msgs[-1].fix_type == 1 and msgs[-1].satellites_visible == 255 and msgs[-1].lat == 0
+    assert msgs[-1].fix_type == 0 and msgs[-1].satellites_visible == 0 and msgs[-1].lat == 0
+
+
+def test_gps_raw_int_carries_a_fix_without_altitude_or_course_and_the_tick_its_other_messages():
+    # a GGA with a fix and no altitude pairs to a 2D fix (alt NaN); a VTG with an empty course
+    # to a 3D fix with no velocity (every 3D fix of four stored gpsd captures, neo-m8n's among
+    # them): either raised in GPS_RAW_INT, and the tick lost every message due, heartbeat too
+    from protocol.gcs import _gps_raw_int
+
+    nan = math.nan
+    two_d = GpsFix(t_s=1.0, fix_type=2, lat_deg=44.2, lon_deg=12.0, alt_m=nan, v_n=np.array([1.0, 0.0, nan]))
+    m = _gps_raw_int(two_d)
+    assert (m.fix_type, m.lat, m.alt, m.vel) == (2, units.deg_to_e7(44.2), 0, 100)
+    m = _gps_raw_int(dataclasses.replace(two_d, fix_type=3, alt_m=30.0, v_n=np.full(3, nan)))
+    assert (m.fix_type, m.alt, m.vel, m.cog) == (3, 30000, units.UINT16_UNKNOWN, units.UINT16_UNKNOWN)
+    node, link, step, _ = _bench(_scenario())
+    gcs = Gcs()
+    link.inbox.append(gcs.msg(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 4, 1)))
+    step(250)
+    node.core.last_gps = two_d  # the NMEA path's 2D fix, as the receiver's last report
+    node.core.last_gps_at_s = node.last_output.t_s
+    link.sent.clear()
+    step(250, drop_gps=True)
+    kinds = [x.get_type() for x in gcs.decode(link.sent)]
+    assert kinds.count("HEARTBEAT") >= 1 and kinds.count("GPS_RAW_INT") >= 3 and kinds.count("ATTITUDE") >= 3
 
 
 def test_home_is_announced_once_it_is_set_and_no_position_goes_out_before():
     node, link, step, answers = _bench(_scenario(ttff_s=1.0))
+    link.inbox.append(Gcs().msg(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_POSITION, 4, 1)))
     gcs = Gcs()
     dec = Decoder()
     link.inbox.append(gcs.msg(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0,
@@ -147,6 +173,8 @@ def test_home_is_announced_once_it_is_set_and_no_position_goes_out_before():
     ack = [m for m in msgs if m.get_type() == "COMMAND_ACK"]
     assert ack and ack[0].result == M.MAV_RESULT_FAILED  # asked before the first fix
     assert not any(m.get_type() in ("HOME_POSITION", "GPS_GLOBAL_ORIGIN") for m in msgs)
+    # nor a local position on the ground-station link (it streamed zeros)
+    assert not any(m.get_type() in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT") for m in msgs)
     # the lock-step answers carry no position without an origin (they carried zeros)
     types = {m.get_type() for a in answers for m in dec.decode_datagram(a)}
     assert "ATTITUDE_QUATERNION" in types and not types & {"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"}
@@ -161,6 +189,20 @@ def test_home_is_announced_once_it_is_set_and_no_position_goes_out_before():
     assert home[0].latitude == origin[0].latitude == units.deg_to_e7(lat0)
     last = {m.get_type() for m in dec.decode_datagram(answers[-1])}
     assert {"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"} <= last
+    assert any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs)
+    # a reset (a restarted sim of the same seed) brings the same origin back: announced again
+    # (it was not: the link remembered having said it)
+    from protocol.gcs import VehicleFace
+
+    from test_gcs import snap
+
+    face = VehicleFace(params=None)
+    said = []
+    for t, origin in ((1.0, (44.22, 12.04, 30.0)), (2.0, None), (3.0, (44.22, 12.04, 30.0))):
+        s = dataclasses.replace(snap(t), origin=origin)
+        said.append([m.get_type() for m in Gcs().rx.decode_datagram(b"".join(face.tick(t, s)))
+                     if m.get_type() in ("HOME_POSITION", "GPS_GLOBAL_ORIGIN")])
+    assert said == [["HOME_POSITION", "GPS_GLOBAL_ORIGIN"], [], ["HOME_POSITION", "GPS_GLOBAL_ORIGIN"]]
 
 
 # ------------------------------------------------------------------ the sensor link's edge cases
@@ -191,27 +233,34 @@ def test_a_hil_sensor_without_an_imu_sample_is_counted_and_dropped():
 
 def test_a_late_copy_of_an_older_frame_is_dropped_and_a_real_restart_still_resets():
     node = EstimateNode(EstimatorCore(CoreConfig(attitude=("dcm",), declination_deg=2.5)), None)
+    wall = [100.0]
+    node._clock = lambda: wall[0]
     frames = _frames(6)
     for f in frames[:4]:
         node.answer(f)
     origin = node.core.position.origin
     q_before = node.core.filters["dcm"].q_nb
     assert node.answer(frames[2]) is None  # reordered on the link: it reset the core (origin lost)
-    assert node.stats.stale == 1 and node.stats.resets == 1
+    assert node.answer(frames[0]) is None  # frame 0, the reset bit's, the one resent most
+    assert node.stats.stale == 2 and node.stats.resets == 1
     assert np.array_equal(node.core.filters["dcm"].q_nb, q_before)
     node.answer(frames[4])
     assert node.core.position.origin is origin and node.stats.resets == 1
-    # a sender whose time went back by more than LATE_FRAME_S without the reset bit: a new run
-    later = _frames(1, _scenario().replace(seed=2))[0]  # t = 0 again
+    # a new run of the same seed starts with the same bytes: after RUN_START_COPY_S it is one
+    from quadsitl.nodes.estimate_node import RUN_START_COPY_S
+
+    wall[0] += RUN_START_COPY_S + 0.1
+    assert node.answer(frames[0]) is not None and node.stats.resets == 2
+    assert node.answer(frames[1]) is not None and node.stats.stale == 2  # the new run's own frame 1
+    # a sender whose time went back without the reset bit (another seed: other bytes): a new run
     node2 = EstimateNode(EstimatorCore(CoreConfig(attitude=("dcm",), declination_deg=2.5)), None)
-    sc = _scenario()
-    sim = Simulation(sc)
-    sn = SimNode(sim)
-    for _ in range(400):  # 1.6 s
-        node2.answer(sn._encode_frame(sim.sense())[0])
-        sim.advance(None)
+    run1 = _frames(150)  # 0.6 s, shorter than the copies kept
+    for f in run1:
+        node2.answer(f)
+    run2 = _frames(3, _scenario().replace(seed=2))
     resets = node2.stats.resets
-    node2.answer(later)
+    for f in run2[1:]:  # its frame 0 (the reset bit) lost
+        assert node2.answer(f) is not None
     assert node2.stats.resets == resets + 1 and node2.stats.stale == 0
 
 
@@ -318,3 +367,23 @@ def test_the_report_gives_the_filters_the_simulated_worlds_declination(monkeypat
     fly_one(("thesis", 1, 14.0, False))
     world = load_scenario("thesis").sensors.mag.declination_deg
     assert world == 2.5 and len(seen) >= 5 and set(seen) == {world}, seen
+
+
+def test_the_in_process_closed_loop_holds_on_the_truth_until_the_first_fix():
+    # evaluation.run_flight(control_source='estimate') flew on the core's zeros before its first
+    # fix: with a 2 s time to first fix the hover's take-off climbed on an altitude loop that saw
+    # 0 m; the truth position until then keeps it on its plan (as SimNode flies it)
+    from quadsitl.evaluation import run_flight
+
+    sc = _scenario(ttff_s=2.0, duration_s=4.0)
+    cfg = CoreConfig(attitude=("dcm",), declination_deg=2.5)
+    late = run_flight(sc, cfg, control_source="estimate")
+    truth = run_flight(sc, cfg, control_source="truth")
+    k = int(2.0 * sc.frame_rate_hz) - 1  # the frame before the first fix
+    # until then both fly the position loop on the truth; the late one's attitude loop on DCM's
+    # estimate, whose tilt error on this hover stays below 0.5 deg: at most
+    # g sin(0.5 deg) (2 s)^2 / 2 = 0.17 m apart horizontally, and a thrust off the vertical by
+    # that much changes the climb by 1 - cos(0.5 deg), 4e-5 of it: 1 cm. On zeros its altitude
+    # loop saw 0 m all along
+    d = np.abs(late.p_true[k] - truth.p_true[k])
+    assert d[:2].max() < 0.2 and d[2] < 0.01, (late.p_true[k], truth.p_true[k])

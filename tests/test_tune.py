@@ -24,6 +24,16 @@ def cache_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("tune_cache")
 
 
+WORLD_DECLINATION_DEG = 2.5  # the thesis scenarios' [sensors.mag] declination_deg, which tune's core takes
+
+
+def test_the_cache_core_takes_the_simulated_worlds_declination():
+    from sitl.scenario import load_scenario
+
+    assert {load_scenario(n).sensors.mag.declination_deg for n in tune.SCENARIOS} == {WORLD_DECLINATION_DEG}
+    assert tune._core_config().declination_deg == WORLD_DECLINATION_DEG
+
+
 @pytest.fixture(scope="module")
 def flights(cache_dir):
     specs = tune.flight_specs(0, 2, DURATION, cache_dir)  # one thesis, one thesis-bias10
@@ -43,15 +53,16 @@ def _cli(args):
 @pytest.mark.parametrize("name", ["dcm", "suh"])
 def test_cached_evaluation_equals_estimator_core(flights, name):
     # GIVEN the bias-x10 flight, WHEN the default filter runs over the cached arrays and the
-    # EstimatorCore (default config: IGRF declination, Crassidis mag calibration; no heading
-    # re-alignment, as the cache's core) over the same
+    # EstimatorCore (the cache's config: the world's declination since session 16, Crassidis mag
+    # calibration; no heading re-alignment) over the same
     # recording, THEN the metrics agree to rounding: the cache holds exactly the core's filter
     # inputs and declination, so the only difference allowed is float summation order (1e-9
     # relative is 1e6 times the double epsilon over 1900 scored frames).
     fl = flights[1]
     got = tune.evaluate_task(name, tune.default_values(name), fl)["metrics"]
     # (the cache's core has no heading re-alignment: a core-level edit the cache cannot replay)
-    res = replay(record_flight(tune.scenario_for(fl)), CoreConfig(attitude=(name,), mag_heading_realign=False))
+    res = replay(record_flight(tune.scenario_for(fl)),
+                 CoreConfig(attitude=(name,), mag_heading_realign=False, declination_deg=WORLD_DECLINATION_DEG))
     att = list(attitude_rmse_deg(res, name).values())
     b = bias_rmse(res, name)
     np.testing.assert_allclose(got["att_rmse_deg"], att, rtol=1e-9, atol=0)
@@ -64,7 +75,8 @@ def test_cached_position_equals_estimator_core(flights):
     # the position Kalman on the cached DCM attitude, GPS and baro vs the core's own (as above)
     fl = flights[0]
     got = tune.evaluate_task("kalman", tune.default_values("kalman"), fl)["metrics"]["pos_rmse_m"]
-    res = replay(record_flight(tune.scenario_for(fl)), CoreConfig(attitude=("dcm",), mag_heading_realign=False))
+    res = replay(record_flight(tune.scenario_for(fl)),
+                 CoreConfig(attitude=("dcm",), mag_heading_realign=False, declination_deg=WORLD_DECLINATION_DEG))
     np.testing.assert_allclose(got, list(position_rmse_m(res).values()), rtol=1e-9, atol=0)
 
 

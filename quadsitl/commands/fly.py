@@ -288,8 +288,8 @@ def command(scenario_name, attitude, position, declination, gps_accel, params_fi
             m = flight_metrics(sim, node.answers, order, stats.wall_time_s)
             m["primary"] = order[0]
             m["resends"] = stats.resends
+            m["frames_without_position"] = stats.frames_without_position
             if stats.frames_without_position:
-                m["frames_without_position"] = stats.frames_without_position
                 m["note"] = ((m.get("note", "") + "; ") if m.get("note") else "") + no_position_note(stats)
             results.append(m)
             if progress is not None:

@@ -11,14 +11,16 @@ with frame k's ``time_boot_ms``, ride in the answer to frame k+1 (docs/lockstep.
 "Pipelined answers").  A repeated frame (the sim resent it after a loss, or to collect the last
 frame's estimates) is answered from the cache, with that frame's own other-filter estimates
 appended once they exist, so losses never change an estimate; a frame with the reset bit, or
-whose time runs backwards by more than LATE_FRAME_S, re-initialises the core; a frame up to
-LATE_FRAME_S older than the last (a late copy on a link that reorders) is counted and dropped.
+whose time runs backwards, re-initialises the core; a byte-for-byte copy of one of the run's
+last RECENT_FRAMES frames, or of its first within RUN_START_COPY_S (late, on a link that
+reorders), is counted and dropped.
 Before the first fix (no local origin) the answer carries no position messages.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 from protocol import hil
@@ -27,10 +29,12 @@ from quadsitl.frames import ned_to_geodetic, quat_to_euler
 from quadsitl.estimation import ATTITUDE_FILTERS, POSITION_FILTERS, PRIMARY_COMPONENT, EstimatorCore
 
 SYSTEM_ID = 1
-LATE_FRAME_S = 1.0
-"""A frame at most this much older than the last one processed is a late copy (reordered on the
-link) and is dropped; further back without the reset bit, time ran backwards: a new run, which
-re-initialises the core."""
+RECENT_FRAMES = 1000
+"""Datagrams of the run kept to recognise a late copy (4 s at 250 Hz): one equal to any of them is
+dropped."""
+RUN_START_COPY_S = 2.0
+"""A copy of the run's first frame (reset bit) this soon after it (wall clock) is a late copy;
+later it is a new run of the same seed, whose first frame has the same bytes."""
 _FRAME_MSGIDS = frozenset((dialect.MAVLINK_MSG_ID_HIL_SENSOR, dialect.MAVLINK_MSG_ID_HIL_GPS,
                            dialect.MAVLINK_MSG_ID_NAMED_VALUE_INT))  # the NMEA second's marker
 
@@ -75,6 +79,11 @@ class EstimateNode:
         self._last_usec = None
         self._last_answer = b""
         self._last_datagram = b""  # the sensor datagram _last_answer answers
+        self._recent = deque()  # the run's last RECENT_FRAMES datagrams answered, oldest first
+        self._recent_set: set = set()
+        self._run_start = b""  # the datagram that started the run (a reset)
+        self._run_start_wall = 0.0
+        self._clock = time.monotonic
         self._deferred = b""  # the other filters' packets of the last frame, for the next answer
         self._pending = None  # (output, time_usec) whose other filters have not run yet
         self.last_output = None
@@ -132,10 +141,30 @@ class EstimateNode:
         if data and data == self._last_datagram and self._last_answer:
             self.stats.duplicates += 1
             return self._last_answer
+        if data and (data in self._recent_set or (data == self._run_start
+                                                    and self._clock() - self._run_start_wall < RUN_START_COPY_S)):
+            # a copy of a frame of this run answered before the last one: late, on a link that
+            # reorders datagrams (never on loopback). Its answer went out; processing it again
+            # would take its older time for a new run and re-initialise the core. Byte for
+            # byte, so a new run over the same times is not taken for one; the run's first
+            # frame (the reset bit) only shortly after it came, as a new run of the same seed
+            # starts with the same bytes
+            self.stats.stale += 1
+            return None
+        resets = self.stats.resets
         msgs, rest = self._decoder.decode_selected(data, _wanted)
         answer = self.handle_frame(msgs, rest)
         if answer is not None:
             self._last_datagram = data
+            if self.stats.resets != resets:  # a new run: its own frames from here
+                self._recent.clear()
+                self._recent_set.clear()
+                self._run_start, self._run_start_wall = data, self._clock()
+            else:
+                self._recent.append(data)
+                self._recent_set.add(data)
+                if len(self._recent) > RECENT_FRAMES:
+                    self._recent_set.discard(self._recent.popleft())
         return answer
 
     def handle_frame(self, msgs, raw=()) -> bytes | None:
@@ -166,11 +195,6 @@ class EstimateNode:
         if t_us == self._last_usec and not reset:
             self.stats.duplicates += 1
             return self._last_answer
-        if not reset and self._last_usec is not None and self._last_usec - LATE_FRAME_S * 1e6 <= t_us < self._last_usec:
-            # a frame older than the last one, by less than LATE_FRAME_S: a late copy (a link
-            # that reorders datagrams), not a new flight; its answer went out already
-            self.stats.stale += 1
-            return None
         self.finish_frame()  # normally done already, right after the previous answer was sent
         if reset or (self._last_usec is not None and t_us < self._last_usec):
             self.stats.resets += 1

@@ -69,8 +69,8 @@ _MADGWICK_GAIN = ("MADG_GYRO_ERR", "MADG_BETA")  # one of the two is listed (doc
 
 T_PER_MGAUSS = 1e-7
 GPS_REPORT_TIMEOUT_S = 4.0
-"""A receiver silent this long is reported as no GPS data (ArduPilot's AP_GPS GPS_TIMEOUT_MS is
-4000 ms), by the frames' clock."""
+"""A receiver silent this long is reported as no GPS (NO_GPS, 0 satellites), as ArduPilot's AP_GPS
+clears the receiver's state after its GPS_TIMEOUT_MS of 4000 ms; by the frames' clock."""
 COMPASS_OFS_MAX_MG = 999.0  # |offset| < 1e-4 T, what CoreConfig.mag_offsets_t accepts
 ANNOUNCE_STEP = {"COMPASS_DEC": math.radians(0.1), "COMPASS_OFS_X": 1.0, "COMPASS_OFS_Y": 1.0, "COMPASS_OFS_Z": 1.0}
 """The parameters the core changes by itself (the automatic declination at the first fix, the
