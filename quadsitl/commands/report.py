@@ -427,7 +427,7 @@ def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
 
     t = d["t_s"]
     m = t >= d["mission_start_s"]
-    fig, axs = plt.subplots(3, 1, figsize=(13, 8.5), sharex=True)
+    fig, axs = plt.subplots(3, 1, figsize=(15, 8.5), sharex=True)
     for j, a in enumerate(AXES):
         ax = axs[j]
         for f in FILTERS:
@@ -447,7 +447,8 @@ def _plot_attitude_errors(plt, sc: str, d: dict, out_dir: str) -> str:
             ax.set_ylim(-5.0, 5.0)
         ax.set_ylabel(f"{a} error, deg")
         ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize=7, ncol=2)
+        # beside the panel, not on it (it hid the last seconds' peaks)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=8, borderaxespad=0.0)
     axs[-1].set_xlabel("t, s")
     fig.suptitle(f"{sc}: attitude error, estimate - truth (seed 1, the thesis's setting); grey line: "
                  "mission start, RMSE from there")
