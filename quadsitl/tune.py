@@ -34,6 +34,7 @@ gathered by trial key, so the outcome does not depend on ``workers`` or the exec
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -242,8 +243,33 @@ def _core_config():
     return CoreConfig(attitude=("dcm",), position="kalman", mag_heading_realign=False, declination_deg=decl.pop())
 
 
+CODE_DIGEST_SOURCES = ("sitl", "estimators", "quadsitl/estimation.py", "quadsitl/evaluation.py",
+                       "quadsitl/frames.py", "quadsitl/samples.py", "quadsitl/tune.py")
+"""What a cached flight's arrays (and a trial's metrics) are computed by: their digest is part of
+the cache key and of --resume's identity, so that a changed simulator, preset, filter or core
+never serves flights recorded by another (until session 16 the key held the scenario's name
+only: an edited preset or another version on a cluster worker reused stale flights)."""
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """sha1 (12 hex) over the bytes of every .py and .toml file of CODE_DIGEST_SOURCES, in path
+    order (the same source gives the same digest on every machine)."""
+    root = Path(__file__).resolve().parent.parent
+    files = []
+    for src in CODE_DIGEST_SOURCES:
+        p = root / src
+        files += sorted(q for q in p.rglob("*") if q.suffix in (".py", ".toml")) if p.is_dir() else [p]
+    h = hashlib.sha1()
+    for f in files:
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def cache_path(flight: dict) -> Path:
-    key = json.dumps([CACHE_VERSION, flight["scenario"], flight["seed"], flight["duration_s"], repr(_core_config())])
+    key = json.dumps([CACHE_VERSION, flight["scenario"], flight["seed"], flight["duration_s"], repr(_core_config()),
+                      repr(scenario_for(flight)), code_digest()])
     h = hashlib.sha1(key.encode()).hexdigest()[:10]
     d = "full" if flight["duration_s"] is None else f"{flight['duration_s']:g}s"
     return Path(flight["cache_dir"]) / f"{flight['scenario']}_{flight['seed']}_{d}_{h}.npz"
@@ -659,7 +685,8 @@ class TuneConfig:
     def identity(self) -> dict:
         """What must match for --resume to continue a results file."""
         out = {"format": TUNE_FORMAT, "filter": self.filter, "trials": self.trials, "seed": self.seed,
-               "flights": self.flights, "duration_s": self.duration_s, "method": self.method}
+               "flights": self.flights, "duration_s": self.duration_s, "method": self.method,
+               "code": code_digest()}
         if self.cost != "filter":  # results files written before the option stay resumable
             out["cost"] = self.cost
         return out
@@ -806,8 +833,10 @@ def staged_search(run: Runner) -> dict:
             idx += 1
         for t in run.evaluate(items, "staged", stage):
             if t["cost"] < best_cost:
-                best_cost, best_x = t["cost"], _log10_of(sp, t["params"])
-    return {"best_params": _values(sp, best_x), "best_cost": best_cost, "evaluations": sum(budgets)}
+                best_cost, best_x, best_params = t["cost"], _log10_of(sp, t["params"]), t["params"]
+    # the trial's own values: 10 ** log10(v) is off by an ulp for ~0.1 % of values, and the best
+    # trial's lookup by its values then raised KeyError after the whole search (session 16)
+    return {"best_params": best_params, "best_cost": best_cost, "evaluations": sum(budgets)}
 
 
 def de_search(run: Runner) -> dict:

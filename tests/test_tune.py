@@ -285,3 +285,46 @@ def test_the_cache_progress_counts_only_the_flights_it_simulates(tmp_path, cache
         close()
     # one missing flight: 0/1 before it exists, 1/1 once it does
     assert calls == [(0, 1, False), (1, 1, True)]
+
+
+def test_a_staged_search_whose_best_value_does_not_survive_log10_still_writes_its_result(tmp_path, monkeypatch):
+    # 10 ** log10(v) is off by an ulp for ~0.1 % of values; the staged search reported its best
+    # through that round trip and run_tune's lookup of the best trial by its values raised
+    # KeyError after the whole search, before best_<filter>.json (a review found seed 25)
+    sp = tune.space_for("dcm")
+    lo, hi = np.array([d.lo for d in sp.dims]), np.array([d.hi for d in sp.dims])
+    n1 = tune.stage_budgets(5)[0]
+    found = next((seed, p) for seed in range(2000) for i in range(n1)
+                 for p in [tune._values(sp, lo + tune._unit(seed, (1, 1, i), len(sp.dims)) * (hi - lo))]
+                 if tune._values(sp, tune._log10_of(sp, p)) != p)
+    seed, target = found
+    monkeypatch.setattr(tune, "prepare_flight", lambda fl: "unused")
+    monkeypatch.setattr(tune, "evaluate_task", lambda name, params, fl, cost="filter": {
+        "cost": 0.0 if params == target else 1.0, "metrics": {"att_rmse_deg": [0, 0, 0]}})
+    cfg = tune.TuneConfig(filter="dcm", trials=5, seed=seed, flights=1, duration_s=15.0, method="staged",
+                          out_dir=str(tmp_path))
+    summary = tune.run_tune(cfg, tune.SerialExecutor())
+    assert summary["best_params"] == target
+    assert json.loads((tmp_path / "best_dcm.json").read_text())["params"] == target
+
+
+def test_the_flight_cache_key_follows_the_scenario_and_the_code(tmp_path, monkeypatch):
+    # the key held the scenario's name, seed and duration only: an edited preset (or another
+    # version of the code on a worker) reused the stale flights under the same file name
+    import dataclasses
+
+    flight = tune.flight_specs(0, 1, DURATION, tmp_path)[0]
+    before = tune.cache_path(flight)
+    real = tune.scenario_for
+
+    def edited(fl):
+        sc = real(fl)
+        imu = dataclasses.replace(sc.sensors.imu, gyro_bias_b=(0.03, 0.02, 0.04))
+        return sc.replace(sensors=dataclasses.replace(sc.sensors, imu=imu))
+
+    monkeypatch.setattr(tune, "scenario_for", edited)
+    assert tune.cache_path(flight) != before
+    monkeypatch.setattr(tune, "scenario_for", real)
+    monkeypatch.setattr(tune, "code_digest", lambda: "another")
+    assert tune.cache_path(flight) != before
+    assert tune.TuneConfig(filter="dcm", trials=5).identity()["code"] == "another"
