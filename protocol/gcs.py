@@ -1140,8 +1140,9 @@ def _gps_raw_int(fix: GpsFix | None):
     the sensors stopped): NO_GPS with 0 satellites, what ArduPilot's AP_GPS sends once its
     GPS_TIMEOUT_MS clears the receiver's state. A report without a position (fix type 0 or 1)
     keeps its fix type and satellites; any field a report lacks (NaN: a 2D fix's altitude, a
-    VTG without a course) goes out as common.xml's unknown value (0 for lat/lon/alt, 65535
-    for vel/cog), never as a crash that costs the tick its other messages."""
+    VTG without a course) goes out as 65535 for vel/cog (common.xml's unknown) and 0 for
+    lat/lon/alt (common.xml defines no unknown value for them; the fix type says what holds),
+    never as a crash that costs the tick its other messages."""
     if fix is None or int(fix.fix_type) < 2:
         kind = M.GPS_FIX_TYPE_NO_GPS if fix is None else int(fix.fix_type)
         sats = 0 if fix is None else int(fix.satellites)

@@ -262,7 +262,7 @@ def code_digest() -> str:
         files += sorted(q for q in p.rglob("*") if q.suffix in (".py", ".toml")) if p.is_dir() else [p]
     h = hashlib.sha1()
     for f in files:
-        h.update(str(f.relative_to(root)).encode())
+        h.update(f.relative_to(root).as_posix().encode())
         h.update(f.read_bytes())
     return h.hexdigest()[:12]
 
@@ -592,7 +592,7 @@ def evaluate_task(filter_name: str, params: dict, flight: dict, cost: str = "fil
     c = cost_of(filter_name, metrics, cost, flight["scenario"])
     if not math.isfinite(c):
         c = 1e9  # a diverged filter: worst, but still comparable and JSON-safe
-    return {"cost": c, "metrics": metrics}
+    return {"cost": c, "metrics": metrics, "code": code_digest()}  # the worker's: checked by the client
 
 
 # ------------------------------------------------------------------------------ executors
@@ -716,8 +716,13 @@ class Runner:
         path = cfg.results_path
         if resume and path.exists():
             data = read_results(path)
-            if data.get("config") != cfg.identity():
-                raise TuneError(f"{path}: written for {data.get('config')}, asked to resume {cfg.identity()}")
+            got, want = data.get("config") or {}, cfg.identity()
+            if {k: v for k, v in got.items() if k != "code"} == {k: v for k, v in want.items() if k != "code"} \
+                    and got.get("code") != want["code"]:
+                raise TuneError(f"{path}: written by other source code (digest {got.get('code', 'none: before session 16')}"
+                                f", here {want['code']}): its trials cannot be resumed; start afresh in another --out")
+            if got != want:
+                raise TuneError(f"{path}: written for {got}, asked to resume {want}")
             self.trials = {t["key"]: t for t in data["trials"]}
 
     @property
@@ -743,6 +748,10 @@ class Runner:
         try:
             for (k, p), fs in zip(todo, futs):
                 res = [f.result() for f in fs]
+                other = {r.get("code", code_digest()) for r in res} - {code_digest()}
+                if other:  # a worker (dask, another machine) with other source: its costs are not ours
+                    raise TuneError(f"a worker runs other code (source digest {', '.join(sorted(other))}, here "
+                                    f"{code_digest()}): install the same version of quadsitl on every worker")
                 self.trials[k] = {
                     "key": k, "method": method, "stage": stage, "params": p,
                     "cost": float(np.mean([r["cost"] for r in res])),

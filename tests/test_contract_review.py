@@ -233,23 +233,19 @@ def test_a_hil_sensor_without_an_imu_sample_is_counted_and_dropped():
 
 def test_a_late_copy_of_an_older_frame_is_dropped_and_a_real_restart_still_resets():
     node = EstimateNode(EstimatorCore(CoreConfig(attitude=("dcm",), declination_deg=2.5)), None)
-    wall = [100.0]
-    node._clock = lambda: wall[0]
     frames = _frames(6)
     for f in frames[:4]:
         node.answer(f)
     origin = node.core.position.origin
     q_before = node.core.filters["dcm"].q_nb
     assert node.answer(frames[2]) is None  # reordered on the link: it reset the core (origin lost)
-    assert node.answer(frames[0]) is None  # frame 0, the reset bit's, the one resent most
+    assert node.answer(frames[1]) is None
     assert node.stats.stale == 2 and node.stats.resets == 1
     assert np.array_equal(node.core.filters["dcm"].q_nb, q_before)
     node.answer(frames[4])
     assert node.core.position.origin is origin and node.stats.resets == 1
-    # a new run of the same seed starts with the same bytes: after RUN_START_COPY_S it is one
-    from quadsitl.nodes.estimate_node import RUN_START_COPY_S
-
-    wall[0] += RUN_START_COPY_S + 0.1
+    # frame 0 again (the reset bit) is a new run: a run of the same seed starts with the same
+    # bytes, at once in a script (a late copy of it on a reordering link cannot be told apart)
     assert node.answer(frames[0]) is not None and node.stats.resets == 2
     assert node.answer(frames[1]) is not None and node.stats.stale == 2  # the new run's own frame 1
     # a sender whose time went back without the reset bit (another seed: other bytes): a new run

@@ -328,3 +328,23 @@ def test_the_flight_cache_key_follows_the_scenario_and_the_code(tmp_path, monkey
     monkeypatch.setattr(tune, "code_digest", lambda: "another")
     assert tune.cache_path(flight) != before
     assert tune.TuneConfig(filter="dcm", trials=5).identity()["code"] == "another"
+
+
+def test_a_worker_with_other_code_is_refused_and_resume_names_a_source_change(tmp_path, monkeypatch):
+    # a dask worker with another version's presets wrote its costs into the results file under
+    # the client's digest; --resume of a file from other source said "the same options" fix it
+    real = tune.evaluate_task
+    monkeypatch.setattr(tune, "prepare_flight", lambda fl: "unused")
+    monkeypatch.setattr(tune, "evaluate_task", lambda name, params, fl, cost="filter": {
+        "cost": 1.0, "metrics": {"att_rmse_deg": [0, 0, 0]}, "code": "a-worker-elsewhere"})
+    cfg = tune.TuneConfig(filter="dcm", trials=5, seed=1, flights=1, duration_s=15.0, method="staged",
+                          out_dir=str(tmp_path))
+    with pytest.raises(tune.TuneError, match="a worker runs other code"):
+        tune.run_tune(cfg, tune.SerialExecutor())
+    monkeypatch.setattr(tune, "evaluate_task", real)
+    path = cfg.results_path
+    data = json.loads(path.read_text())
+    data["config"]["code"] = "older"
+    path.write_text(json.dumps(data))
+    with pytest.raises(tune.TuneError, match="written by other source code"):
+        tune.Runner(cfg, tune.SerialExecutor(), [], resume=True)

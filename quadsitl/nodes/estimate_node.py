@@ -12,8 +12,8 @@ with frame k's ``time_boot_ms``, ride in the answer to frame k+1 (docs/lockstep.
 frame's estimates) is answered from the cache, with that frame's own other-filter estimates
 appended once they exist, so losses never change an estimate; a frame with the reset bit, or
 whose time runs backwards, re-initialises the core; a byte-for-byte copy of one of the run's
-last RECENT_FRAMES frames, or of its first within RUN_START_COPY_S (late, on a link that
-reorders), is counted and dropped.
+last RECENT_FRAMES frames after its first (late, on a link that reorders) is counted and
+dropped.
 Before the first fix (no local origin) the answer carries no position messages.
 """
 
@@ -32,9 +32,6 @@ SYSTEM_ID = 1
 RECENT_FRAMES = 1000
 """Datagrams of the run kept to recognise a late copy (4 s at 250 Hz): one equal to any of them is
 dropped."""
-RUN_START_COPY_S = 2.0
-"""A copy of the run's first frame (reset bit) this soon after it (wall clock) is a late copy;
-later it is a new run of the same seed, whose first frame has the same bytes."""
 _FRAME_MSGIDS = frozenset((dialect.MAVLINK_MSG_ID_HIL_SENSOR, dialect.MAVLINK_MSG_ID_HIL_GPS,
                            dialect.MAVLINK_MSG_ID_NAMED_VALUE_INT))  # the NMEA second's marker
 
@@ -81,9 +78,6 @@ class EstimateNode:
         self._last_datagram = b""  # the sensor datagram _last_answer answers
         self._recent = deque()  # the run's last RECENT_FRAMES datagrams answered, oldest first
         self._recent_set: set = set()
-        self._run_start = b""  # the datagram that started the run (a reset)
-        self._run_start_wall = 0.0
-        self._clock = time.monotonic
         self._deferred = b""  # the other filters' packets of the last frame, for the next answer
         self._pending = None  # (output, time_usec) whose other filters have not run yet
         self.last_output = None
@@ -141,14 +135,13 @@ class EstimateNode:
         if data and data == self._last_datagram and self._last_answer:
             self.stats.duplicates += 1
             return self._last_answer
-        if data and (data in self._recent_set or (data == self._run_start
-                                                    and self._clock() - self._run_start_wall < RUN_START_COPY_S)):
+        if data and data in self._recent_set:
             # a copy of a frame of this run answered before the last one: late, on a link that
             # reorders datagrams (never on loopback). Its answer went out; processing it again
             # would take its older time for a new run and re-initialise the core. Byte for
-            # byte, so a new run over the same times is not taken for one; the run's first
-            # frame (the reset bit) only shortly after it came, as a new run of the same seed
-            # starts with the same bytes
+            # byte, so a new run over the same times is not taken for one. The run's first
+            # frame (the reset bit) is not kept: a new run of the same seed starts with the
+            # same bytes, and is the likelier of the two (docs/lockstep.md)
             self.stats.stale += 1
             return None
         resets = self.stats.resets
@@ -159,7 +152,6 @@ class EstimateNode:
             if self.stats.resets != resets:  # a new run: its own frames from here
                 self._recent.clear()
                 self._recent_set.clear()
-                self._run_start, self._run_start_wall = data, self._clock()
             else:
                 self._recent.append(data)
                 self._recent_set.add(data)
