@@ -1152,10 +1152,7 @@ def _gps_raw_int(fix: GpsFix | None):
         )
     g = "GPS_RAW_INT"
     w = units.to_wire
-
-    def known(v) -> bool:
-        return math.isfinite(v)
-
+    known = math.isfinite
     vel = fix.ground_speed
     # eph/epv here are HDOP/VDOP x 100 (common.xml), not the accuracy in cm HIL_GPS carries;
     # the accuracies go in the MAVLink 2 extensions h_acc / v_acc (mm). HIL_GPS gives no HDOP:

@@ -312,7 +312,7 @@ def encode_hil_state_quaternion(
 ):
     """HIL_STATE_QUATERNION of the true state: quaternion, body rates, lat/lon degE7, ``alt`` =
     MSL altitude in mm (``truth.alt_m``, not the local down coordinate), NED velocity cm/s,
-    airspeeds cm/s (default: |v_n|, still air; indicated = true) and x/y/zacc = body specific
+    airspeeds cm/s (default: |v_n - wind_n|, the speed through the air; indicated = true) and x/y/zacc = body specific
     force in mG (see :func:`specific_force_b`)."""
     del mav
     time_usec = _check_time_usec(time_usec)
@@ -322,7 +322,9 @@ def encode_hil_state_quaternion(
     w = _vec3(truth.omega_b, "truth.omega_b")
     v = _vec3(truth.v_n, "truth.v_n")
     f_b = specific_force_b(truth)
-    tas = float(np.linalg.norm(v)) if true_airspeed_mps is None else float(true_airspeed_mps)
+    # through the simulated air (v - 0 is v exactly: still air gives |v_n| bit for bit)
+    tas = float(np.linalg.norm(v - np.asarray(truth.wind_n, dtype=float))) if true_airspeed_mps is None \
+        else float(true_airspeed_mps)
     return dialect.MAVLink_hil_state_quaternion_message(
         time_usec,
         [float(x) for x in q],

@@ -185,12 +185,9 @@ def run_flight(scenario, core_config: CoreConfig | None = None, control_source: 
     while not sim.done:
         frame = sim.sense()
         out = col.step(i, frame)
-        if core.position.origin is None:  # no position yet: it flew on zeros until session 16
-            x = sim.state.x
-            p_n, v_n = np.array(x[0:3], dtype=float), np.array(x[3:6], dtype=float)
-        else:
-            p_n, v_n = out.p_n, out.v_n
-        nav = Estimate(t_s=out.t_s, q_nb=out.q_nb, omega_b=out.omega_b, p_n=p_n, v_n=v_n)
+        # no position yet (no origin): the truth's, as SimNode flies it (zeros until session 16)
+        pos = out if core.position.origin is not None else sim.state
+        nav = Estimate(t_s=out.t_s, q_nb=out.q_nb, omega_b=out.omega_b, p_n=pos.p_n, v_n=pos.v_n)
         sim.advance(nav)
         i += 1
     return _finish(col, scenario, sim.arrays(), float(sim.plan.mission_start_s))

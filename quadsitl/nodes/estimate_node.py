@@ -20,7 +20,6 @@ Before the first fix (no local origin) the answer carries no position messages.
 from __future__ import annotations
 
 import time
-from collections import deque
 from dataclasses import dataclass
 
 from protocol import hil
@@ -76,8 +75,7 @@ class EstimateNode:
         self._last_usec = None
         self._last_answer = b""
         self._last_datagram = b""  # the sensor datagram _last_answer answers
-        self._recent = deque()  # the run's last RECENT_FRAMES datagrams answered, oldest first
-        self._recent_set: set = set()
+        self._recent: dict = {}  # the run's last RECENT_FRAMES datagrams answered, oldest first
         self._deferred = b""  # the other filters' packets of the last frame, for the next answer
         self._pending = None  # (output, time_usec) whose other filters have not run yet
         self.last_output = None
@@ -135,7 +133,7 @@ class EstimateNode:
         if data and data == self._last_datagram and self._last_answer:
             self.stats.duplicates += 1
             return self._last_answer
-        if data and data in self._recent_set:
+        if data and data in self._recent:
             # a copy of a frame of this run answered before the last one: late, on a link that
             # reorders datagrams (never on loopback). Its answer went out; processing it again
             # would take its older time for a new run and re-initialise the core. Byte for
@@ -151,12 +149,10 @@ class EstimateNode:
             self._last_datagram = data
             if self.stats.resets != resets:  # a new run: its own frames from here
                 self._recent.clear()
-                self._recent_set.clear()
             else:
-                self._recent.append(data)
-                self._recent_set.add(data)
+                self._recent[data] = None
                 if len(self._recent) > RECENT_FRAMES:
-                    self._recent_set.discard(self._recent.popleft())
+                    del self._recent[next(iter(self._recent))]
         return answer
 
     def handle_frame(self, msgs, raw=()) -> bytes | None:

@@ -9,6 +9,7 @@ repeated frame from its cache, so a resend never changes an estimate).  See docs
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -172,10 +173,7 @@ class SimNode:
         ]
         if frame.gps is not None:
             packets.append(encode(self.mav, hil.encode_hil_gps(self.mav, frame.gps, t_us)))
-        tr = frame.truth
-        # the airspeed through the air that moves (until session 16 the ground speed, windy or not)
-        tas = None if not any(tr.wind_n) else float(np.linalg.norm(np.asarray(tr.v_n, dtype=float) - tr.wind_n))
-        packets.append(encode(self.mav, hil.encode_hil_state_quaternion(self.mav, tr, t_us, true_airspeed_mps=tas)))
+        packets.append(encode(self.mav, hil.encode_hil_state_quaternion(self.mav, frame.truth, t_us)))
         if nmea_bytes:
             packets.append(encode(self.mav, hil.encode_nmea_second(self.mav, nmea_bytes, t_us)))
         if frame.index == 0:
@@ -324,9 +322,7 @@ class SimNode:
                                 # the estimator has no position yet (no fix, or restarted): the
                                 # position loop holds on the truth, the attitude loop flies on
                                 # the estimate; counted (a vehicle would not take off so)
-                                x = sim.state.x
-                                nav = Estimate(t_s=nav.t_s, q_nb=nav.q_nb, omega_b=nav.omega_b,
-                                               p_n=np.array(x[0:3], dtype=float), v_n=np.array(x[3:6], dtype=float))
+                                nav = dataclasses.replace(nav, p_n=sim.state.p_n, v_n=sim.state.v_n)
                                 self.stats.frames_without_position += 1
                 elif self.tlog is not None:
                     _, packets = self._encode_frame(frame, nmea_bytes)
